@@ -1,0 +1,292 @@
+use nalgebra::Vector3;
+
+use crate::error::require_finite;
+use crate::frame::check_size;
+use crate::{EefPose, GuidanceError, Mask, MaskOutcome, NotApplicable, PinholeCamera};
+
+/// Projected directions shorter than this many pixels are degenerate.
+const MIN_DIRECTION_PX: f64 = 1e-6;
+/// Pixels closer than 1e-6 px to the projected base are the base pixel itself (`M = 1`): the
+/// angle is undefined there, and projection round-off must not turn it into 0.
+const BASE_RADIUS_SQ: f32 = 1e-12;
+
+/// The cone of the action-guided strategy: which tool axis points forward, how far ahead to look
+/// and how wide the cone opens.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActionCone {
+    tool_axis: Vector3<f64>,
+    z_depth: f64,
+    alpha_deg: f64,
+}
+
+impl ActionCone {
+    /// The paper's default opening angle, degrees.
+    pub const DEFAULT_ALPHA_DEG: f64 = 150.0;
+
+    /// A validated cone: `tool_axis` finite and non-zero (it is normalised), `z_depth > 0`
+    /// metres, `alpha_deg` in `(0, 360]`.
+    pub fn new(tool_axis: [f64; 3], z_depth: f64, alpha_deg: f64) -> Result<Self, GuidanceError> {
+        for v in tool_axis {
+            require_finite("tool_axis", v)?;
+        }
+        let axis = Vector3::from(tool_axis);
+        let norm = axis.norm();
+        if norm < 1e-9 {
+            return Err(GuidanceError::new("tool_axis", "must be a non-zero vector"));
+        }
+        require_finite("z_depth", z_depth)?;
+        if z_depth <= 0.0 {
+            return Err(GuidanceError::new(
+                "z_depth",
+                format!("must be > 0 metres, got {z_depth}"),
+            ));
+        }
+        require_finite("alpha_deg", alpha_deg)?;
+        if !(alpha_deg > 0.0 && alpha_deg <= 360.0) {
+            return Err(GuidanceError::new(
+                "alpha_deg",
+                format!("must be in (0, 360] degrees, got {alpha_deg}"),
+            ));
+        }
+        Ok(Self { tool_axis: axis / norm, z_depth, alpha_deg })
+    }
+
+    /// A cone along the tool's +z axis with the paper's 150° opening.
+    pub fn along_z(z_depth: f64) -> Result<Self, GuidanceError> {
+        Self::new([0.0, 0.0, 1.0], z_depth, Self::DEFAULT_ALPHA_DEG)
+    }
+
+    /// Unit tool axis in the end-effector frame.
+    pub fn tool_axis(&self) -> [f64; 3] {
+        self.tool_axis.into()
+    }
+
+    /// Look-ahead length, metres.
+    pub fn z_depth(&self) -> f64 {
+        self.z_depth
+    }
+
+    /// Full opening angle, degrees.
+    pub fn alpha_deg(&self) -> f64 {
+        self.alpha_deg
+    }
+}
+
+/// The cone on the image plane: base pixel `(u0, v0)` and direction `(du, dv)`, model frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ConeProjection {
+    /// Projected end-effector position `(u0, v0)`: column, row.
+    pub base: (f64, f64),
+    /// Projected tip minus base `(du, dv)`.
+    pub direction: (f64, f64),
+}
+
+/// Projects the base `x` and tip `x + z_depth · R · axis` into the model frame.
+pub fn project_cone(
+    pose: &EefPose,
+    cone: &ActionCone,
+    camera: &PinholeCamera,
+    width: u32,
+    height: u32,
+) -> Result<Result<ConeProjection, NotApplicable>, GuidanceError> {
+    let base = pose.point().map_err(|e| e.within("eef"))?;
+    let rotation = pose.orientation.to_rotation().map_err(|e| e.within("eef"))?;
+    let tip = base + rotation * cone.tool_axis * cone.z_depth;
+    let base_px = match camera.project(&base, width, height) {
+        Ok(p) => p,
+        Err(z) => return Ok(Err(NotApplicable::BehindCamera { point: "base", z })),
+    };
+    let tip_px = match camera.project(&tip, width, height) {
+        Ok(p) => p,
+        Err(z) => return Ok(Err(NotApplicable::BehindCamera { point: "tip", z })),
+    };
+    let direction = (tip_px.0 - base_px.0, tip_px.1 - base_px.1);
+    let length_px = direction.0.hypot(direction.1);
+    if length_px.is_nan() || length_px < MIN_DIRECTION_PX {
+        return Ok(Err(NotApplicable::DegenerateDirection { length_px }));
+    }
+    Ok(Ok(ConeProjection { base: base_px, direction }))
+}
+
+/// The action-guided mask (paper Eq. M_act) for a `width x height` model frame: per pixel
+/// `ψ = cos∠((u − u0, v − v0), (du, dv))`, `M = max((ψ − cos(α/2)) / (1 − cos(α/2)), 0)`,
+/// and `M = 1` at the base pixel itself (within 1e-6 px). Pixel (row r, column c) sits at `(u, v) = (c, r)`.
+pub fn action_mask(
+    pose: &EefPose,
+    cone: &ActionCone,
+    camera: &PinholeCamera,
+    width: u32,
+    height: u32,
+) -> Result<MaskOutcome, GuidanceError> {
+    check_size(width, height)?;
+    let projection = match project_cone(pose, cone, camera, width, height)? {
+        Ok(p) => p,
+        Err(reason) => return Ok(MaskOutcome::NotApplicable(reason)),
+    };
+    Ok(MaskOutcome::Applied(cone_mask(&projection, cone.alpha_deg, width, height)))
+}
+
+/// Rasterises the soft cone. Offsets from the base are computed in f64 and the per-pixel work
+/// runs in f32 so it vectorises.
+fn cone_mask(p: &ConeProjection, alpha_deg: f64, width: u32, height: u32) -> Mask {
+    let (w, h) = (width as usize, height as usize);
+    let half_cos = (alpha_deg.to_radians() / 2.0).cos();
+    // α = 360° makes 1 − cos(α/2) = 2; α → 0 is excluded by ActionCone::new.
+    let inv_span = (1.0 / (1.0 - half_cos)) as f32;
+    let half_cos = half_cos as f32;
+    let dn = p.direction.0.hypot(p.direction.1);
+    let (du, dv) = ((p.direction.0 / dn) as f32, (p.direction.1 / dn) as f32);
+    let dxs: Vec<f32> = (0..w).map(|c| (c as f64 - p.base.0) as f32).collect();
+    let mut values = vec![0.0f32; w * h];
+    for (r, row) in values.chunks_exact_mut(w).enumerate() {
+        let dy = (r as f64 - p.base.1) as f32;
+        let dy2 = dy * dy;
+        let dy_dv = dy * dv;
+        for (m, &dx) in row.iter_mut().zip(&dxs) {
+            let n2 = dx * dx + dy2;
+            let psi = (dx * du + dy_dv) / n2.sqrt();
+            let soft = ((psi - half_cos) * inv_span).clamp(0.0, 1.0);
+            *m = if n2 > BASE_RADIUS_SQ { soft } else { 1.0 };
+        }
+    }
+    Mask::from_trusted(width, height, values)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{CameraPose, ImageTransform, Intrinsics, Orientation};
+    use proptest::prelude::*;
+
+    /// A camera 1 m above the origin looking straight down (OpenCV axes: x right, y down in the
+    /// image means world +x right, world −y down... here world→camera flips y and z).
+    fn overhead(transform: ImageTransform) -> PinholeCamera {
+        #[rustfmt::skip]
+        let m = [
+            1.0, 0.0, 0.0, 0.0,
+            0.0, -1.0, 0.0, 0.0,
+            0.0, 0.0, -1.0, 1.0,
+            0.0, 0.0, 0.0, 1.0,
+        ];
+        PinholeCamera {
+            intrinsics: Intrinsics::new(100.0, 100.0, 32.0, 24.0).unwrap(),
+            pose: CameraPose::from_row_major(&m).unwrap(),
+            transform,
+        }
+    }
+
+    fn pose_pointing(axis_angle: [f64; 3]) -> EefPose {
+        EefPose { position: [0.0, 0.0, 0.5], orientation: Orientation::AxisAngle(axis_angle) }
+    }
+
+    /// Tool +z rotated to world +x: rotate +90° about y.
+    fn pointing_plus_x() -> EefPose {
+        pose_pointing([0.0, std::f64::consts::FRAC_PI_2, 0.0])
+    }
+
+    #[test]
+    fn cone_points_along_projected_axis() {
+        let cam = overhead(ImageTransform::None);
+        let cone = ActionCone::along_z(0.1).unwrap();
+        let proj = project_cone(&pointing_plus_x(), &cone, &cam, 64, 48).unwrap().unwrap();
+        assert!((proj.base.0 - 32.0).abs() < 1e-9 && (proj.base.1 - 24.0).abs() < 1e-9);
+        assert!(proj.direction.0 > 19.0 && proj.direction.1.abs() < 1e-9);
+        let m = action_mask(&pointing_plus_x(), &cone, &cam, 64, 48).unwrap();
+        let m = m.mask().unwrap();
+        assert_eq!(m.at(24, 32), 1.0, "base pixel");
+        assert!((m.at(24, 60) - 1.0).abs() < 1e-6, "straight ahead");
+        assert_eq!(m.at(24, 5), 0.0, "behind");
+    }
+
+    #[test]
+    fn rot180_mirrors_the_cone() {
+        let cone = ActionCone::along_z(0.1).unwrap();
+        let plain = action_mask(&pointing_plus_x(), &cone, &overhead(ImageTransform::None), 64, 48)
+            .unwrap()
+            .into_mask_or_ones(64, 48);
+        let rotated =
+            action_mask(&pointing_plus_x(), &cone, &overhead(ImageTransform::Rot180), 64, 48)
+                .unwrap()
+                .into_mask_or_ones(64, 48);
+        for r in 0..48 {
+            for c in 0..64 {
+                let d = (plain.at(r, c) - rotated.at(47 - r, 63 - c)).abs();
+                assert!(d < 1e-5, "({r},{c}): {d}");
+            }
+        }
+    }
+
+    #[test]
+    fn not_applicable_cases() {
+        let cone = ActionCone::along_z(0.1).unwrap();
+        let cam = overhead(ImageTransform::None);
+        let behind =
+            EefPose { position: [0.0, 0.0, 2.0], orientation: Orientation::AxisAngle([0.0; 3]) };
+        let out = action_mask(&behind, &cone, &cam, 64, 48).unwrap();
+        assert!(matches!(
+            out,
+            MaskOutcome::NotApplicable(NotApplicable::BehindCamera { point: "base", .. })
+        ));
+        // Tool +z points straight up at the camera: projects to a single pixel.
+        let along_ray = pose_pointing([0.0; 3]);
+        let out = action_mask(&along_ray, &cone, &cam, 64, 48).unwrap();
+        assert!(matches!(
+            out,
+            MaskOutcome::NotApplicable(NotApplicable::DegenerateDirection { .. })
+        ));
+        let long = ActionCone::along_z(1.0).unwrap();
+        let out = action_mask(&along_ray, &long, &cam, 64, 48).unwrap();
+        assert!(matches!(
+            out,
+            MaskOutcome::NotApplicable(NotApplicable::BehindCamera { point: "tip", .. })
+        ));
+    }
+
+    #[test]
+    fn cone_parameters_are_validated() {
+        assert_eq!(ActionCone::new([0.0; 3], 0.1, 150.0).unwrap_err().field, "tool_axis");
+        assert_eq!(ActionCone::new([0.0, 0.0, 1.0], 0.0, 150.0).unwrap_err().field, "z_depth");
+        assert_eq!(ActionCone::new([0.0, 0.0, 1.0], 0.1, 0.0).unwrap_err().field, "alpha_deg");
+        assert_eq!(ActionCone::new([0.0, 0.0, 1.0], 0.1, 400.0).unwrap_err().field, "alpha_deg");
+        let bad = EefPose {
+            position: [f64::NAN, 0.0, 0.0],
+            orientation: Orientation::AxisAngle([0.0; 3]),
+        };
+        let cam = overhead(ImageTransform::None);
+        let e = action_mask(&bad, &ActionCone::along_z(0.1).unwrap(), &cam, 8, 8).unwrap_err();
+        assert_eq!(e.field, "eef.position");
+    }
+
+    proptest! {
+        #[test]
+        fn cone_is_symmetric_about_direction(octant in 0u32..8, alpha in 10.0f64..360.0) {
+            // Directions at multiples of 45° mirror integer pixel offsets onto integer offsets.
+            let angle = f64::from(octant) * std::f64::consts::FRAC_PI_4;
+            let direction = (angle.cos() * 20.0, angle.sin() * 20.0);
+            let m = cone_mask(&ConeProjection { base: (32.0, 24.0), direction }, alpha, 64, 48);
+            let (ux, uy) = (angle.cos(), angle.sin());
+            for r in 0..48i32 {
+                for c in 0..64i32 {
+                    let (dx, dy) = (f64::from(c - 32), f64::from(r - 24));
+                    let dot = dx * ux + dy * uy;
+                    let (mx, my) = ((2.0 * dot * ux - dx).round() as i32 + 32, (2.0 * dot * uy - dy).round() as i32 + 24);
+                    if (0..64).contains(&mx) && (0..48).contains(&my) {
+                        let (a, b) = (m.at(r as u32, c as u32), m.at(my as u32, mx as u32));
+                        prop_assert!((a - b).abs() < 1e-5, "({r},{c}) {a} vs ({my},{mx}) {b}");
+                    }
+                }
+            }
+            prop_assert!(m.values().iter().all(|v| (0.0..=1.0).contains(v)));
+        }
+
+        #[test]
+        fn wider_alpha_never_shrinks_the_cone(a in 10.0f64..350.0, extra in 1.0f64..10.0) {
+            let cam = overhead(ImageTransform::None);
+            let narrow = action_mask(&pointing_plus_x(), &ActionCone::new([0.0, 0.0, 1.0], 0.1, a).unwrap(), &cam, 32, 24).unwrap().into_mask_or_ones(32, 24);
+            let wide = action_mask(&pointing_plus_x(), &ActionCone::new([0.0, 0.0, 1.0], 0.1, (a + extra).min(360.0)).unwrap(), &cam, 32, 24).unwrap().into_mask_or_ones(32, 24);
+            for (n, w) in narrow.values().iter().zip(wide.values()) {
+                prop_assert!(w + 1e-6 >= *n);
+            }
+        }
+    }
+}
