@@ -2,6 +2,7 @@ use nalgebra::Vector3;
 
 use crate::error::require_finite;
 use crate::frame::check_size;
+use crate::kernels;
 use crate::{EefPose, GuidanceError, Mask, MaskOutcome, NotApplicable, PinholeCamera};
 
 /// Projected directions shorter than this many pixels are degenerate.
@@ -126,8 +127,8 @@ pub fn action_mask(
     Ok(MaskOutcome::Applied(cone_mask(&projection, cone.alpha_deg, width, height)))
 }
 
-/// Rasterises the soft cone. Offsets from the base are computed in f64 and the per-pixel work
-/// runs in f32 so it vectorises.
+/// Rasterises the soft cone. Offsets from the base are computed in f64, the per-pixel work in
+/// f32 so it vectorises.
 fn cone_mask(p: &ConeProjection, alpha_deg: f64, width: u32, height: u32) -> Mask {
     let (w, h) = (width as usize, height as usize);
     let half_cos = (alpha_deg.to_radians() / 2.0).cos();
@@ -140,14 +141,7 @@ fn cone_mask(p: &ConeProjection, alpha_deg: f64, width: u32, height: u32) -> Mas
     let mut values = vec![0.0f32; w * h];
     for (r, row) in values.chunks_exact_mut(w).enumerate() {
         let dy = (r as f64 - p.base.1) as f32;
-        let dy2 = dy * dy;
-        let dy_dv = dy * dv;
-        for (m, &dx) in row.iter_mut().zip(&dxs) {
-            let n2 = dx * dx + dy2;
-            let psi = (dx * du + dy_dv) / n2.sqrt();
-            let soft = ((psi - half_cos) * inv_span).clamp(0.0, 1.0);
-            *m = if n2 > BASE_RADIUS_SQ { soft } else { 1.0 };
-        }
+        kernels::cone_row(row, &dxs, dy, (du, dv), half_cos, inv_span, BASE_RADIUS_SQ);
     }
     Mask::from_trusted(width, height, values)
 }

@@ -1,10 +1,9 @@
-use fast_image_resize::images::{TypedImage, TypedImageRef};
-use fast_image_resize::pixels::F32;
-use fast_image_resize::{FilterType, ResizeAlg, ResizeOptions, Resizer};
 use ndarray::ArrayViewD;
 
+use crate::blend::background_row;
 use crate::frame::check_size;
-use crate::{GuidanceError, Mask, MaskOutcome, NotApplicable};
+use crate::kernels;
+use crate::{GuidanceError, Mask, MaskOutcome, NotApplicable, RgbFrame};
 
 /// Below this population standard deviation a grid counts as constant.
 const MIN_STD: f64 = 1e-12;
@@ -117,8 +116,8 @@ impl AttentionGrid {
         &self.values
     }
 
-    /// `sigmoid((x - mean) / std)` per cell, with the population standard deviation; `None` when
-    /// the grid is constant.
+    /// `sigmoid((x - mean) / std)` per cell, with the population standard deviation, or why not
+    /// when the grid is constant.
     pub fn normalized(&self) -> Result<Vec<f32>, NotApplicable> {
         let n = self.values.len() as f64;
         let mean = self.values.iter().sum::<f64>() / n;
@@ -127,31 +126,41 @@ impl AttentionGrid {
         if std < MIN_STD {
             return Err(NotApplicable::ConstantAttention { std });
         }
-        Ok(self.values.iter().map(|v| sigmoid((v - mean) / std) as f32).collect())
+        let inv_std = 1.0 / std;
+        Ok(self.values.iter().map(|v| sigmoid(((v - mean) * inv_std) as f32)).collect())
     }
 }
 
-fn sigmoid(x: f64) -> f64 {
+fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
-/// Reusable attention-mask builder: keeps the resizer's scratch buffers between calls.
-pub struct AttentionMasker {
-    resizer: Resizer,
-    options: ResizeOptions,
+/// Source taps of one output coordinate: `(i0, i1, weight of i1)`.
+type Tap = (usize, usize, f32);
+
+/// Bilinear taps with half-pixel centres, as `torch.nn.functional.interpolate(mode="bilinear",
+/// align_corners=False)`: `x = max((d + 0.5) · src / dst − 0.5, 0)`, edges clamped.
+fn bilinear_taps(src: usize, dst: usize) -> Vec<Tap> {
+    let scale = src as f64 / dst as f64;
+    (0..dst)
+        .map(|d| {
+            let x = ((d as f64 + 0.5) * scale - 0.5).max(0.0);
+            let i0 = (x.floor() as usize).min(src - 1);
+            let i1 = (i0 + 1).min(src - 1);
+            (i0, i1, (x - i0 as f64) as f32)
+        })
+        .collect()
 }
 
-impl Default for AttentionMasker {
-    fn default() -> Self {
-        Self {
-            resizer: Resizer::new(),
-            // `Interpolation` keeps the bilinear kernel at a fixed size in both directions: no
-            // anti-aliasing, like `torch.nn.functional.interpolate(mode="bilinear",
-            // align_corners=False)`. Its edge renormalisation equals torch's index clamping.
-            options: ResizeOptions::new()
-                .resize_alg(ResizeAlg::Interpolation(FilterType::Bilinear)),
-        }
-    }
+/// Reusable attention-mask builder: keeps the interpolation taps and scratch rows between calls
+/// (a controller sends the same sizes every step).
+#[derive(Default)]
+pub struct AttentionMasker {
+    key: (usize, usize, u32, u32),
+    col_taps: Vec<Tap>,
+    row_taps: Vec<Tap>,
+    rows: Vec<f32>,
+    rows3: Vec<f32>,
 }
 
 impl AttentionMasker {
@@ -167,23 +176,70 @@ impl AttentionMasker {
         width: u32,
         height: u32,
     ) -> Result<MaskOutcome, GuidanceError> {
+        self.run(grid, width, height, None)
+    }
+
+    /// Attention guidance in one pass: builds the mask and blends `frame` with it row by row
+    /// (the per-channel weights are interpolated inside the blend loop). Returns the mask;
+    /// when guidance does not apply the frame is left untouched.
+    pub fn guide(
+        &mut self,
+        grid: &AttentionGrid,
+        frame: &mut RgbFrame,
+        bg: [u8; 3],
+    ) -> Result<MaskOutcome, GuidanceError> {
+        self.run(grid, frame.width(), frame.height(), Some((frame, bg)))
+    }
+
+    fn run(
+        &mut self,
+        grid: &AttentionGrid,
+        width: u32,
+        height: u32,
+        blend_into: Option<(&mut RgbFrame, [u8; 3])>,
+    ) -> Result<MaskOutcome, GuidanceError> {
         check_size(width, height)?;
         let cells = match grid.normalized() {
             Ok(cells) => cells,
             Err(reason) => return Ok(MaskOutcome::NotApplicable(reason)),
         };
-        let mut out = vec![0.0f32; width as usize * height as usize];
-        let src_pixels: &[F32] = bytemuck::cast_slice(&cells);
-        let src = TypedImageRef::new(grid.cols as u32, grid.rows as u32, src_pixels)
-            .map_err(|e| GuidanceError::new("attention", e.to_string()))?;
-        let dst_pixels: &mut [F32] = bytemuck::cast_slice_mut(&mut out);
-        let mut dst = TypedImage::from_pixels_slice(width, height, dst_pixels)
-            .map_err(|e| GuidanceError::new("image", e.to_string()))?;
-        self.resizer
-            .resize_typed(&src, &mut dst, &self.options)
-            .map_err(|e| GuidanceError::new("attention", format!("resize failed: {e}")))?;
-        // Bilinear weights are convex, so values stay in [0, 1] up to rounding.
-        out.iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
+        let (w, h) = (width as usize, height as usize);
+        let key = (grid.rows, grid.cols, width, height);
+        if self.key != key {
+            self.col_taps = bilinear_taps(grid.cols, w);
+            self.row_taps = bilinear_taps(grid.rows, h);
+            self.key = key;
+        }
+        // Horizontal pass on the (few) grid rows, once per pixel and once per channel; then the
+        // vertical pass is one vectorised lerp per output row.
+        self.rows.resize(grid.rows * w, 0.0);
+        self.rows3.resize(grid.rows * w * 3, 0.0);
+        for ((grid_row, row), row3) in
+            cells.chunks_exact(grid.cols).zip(self.rows.chunks_exact_mut(w)).zip(self.rows3.chunks_exact_mut(w * 3))
+        {
+            for (v, &(x0, x1, t)) in row.iter_mut().zip(&self.col_taps) {
+                let (a, b) = (grid_row[x0], grid_row[x1]);
+                *v = a + t * (b - a);
+            }
+            kernels::spread3(row3, row);
+        }
+        let mut out = vec![0.0f32; w * h];
+        match blend_into {
+            None => {
+                for (m, &(y0, y1, t)) in out.chunks_exact_mut(w).zip(&self.row_taps) {
+                    kernels::lerp_row(m, &self.rows[y0 * w..][..w], &self.rows[y1 * w..][..w], t);
+                }
+            }
+            Some((frame, bg)) => {
+                let bg_row = background_row(w, bg);
+                let pixels = frame.as_bytes_mut().chunks_exact_mut(w * 3);
+                for ((m, px), &(y0, y1, t)) in out.chunks_exact_mut(w).zip(pixels).zip(&self.row_taps) {
+                    kernels::lerp_row(m, &self.rows[y0 * w..][..w], &self.rows[y1 * w..][..w], t);
+                    let (a, b) = (&self.rows3[y0 * w * 3..][..w * 3], &self.rows3[y1 * w * 3..][..w * 3]);
+                    kernels::blend_channels_lerp(px, a, b, t, &bg_row);
+                }
+            }
+        }
         Ok(MaskOutcome::Applied(Mask::from_trusted(width, height, out)))
     }
 }

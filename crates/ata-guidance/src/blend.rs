@@ -1,16 +1,18 @@
-use crate::{GuidanceError, Mask, RgbFrame};
+use crate::{GuidanceError, Mask, RgbFrame, kernels};
 
 /// The paper's neutral gray background.
 pub const DEFAULT_BACKGROUND: [u8; 3] = [128, 128, 128];
 
-/// In place: `o' = o · M + (1 − M) · bg` per channel, rounded to nearest and clamped to 0..=255.
+/// In place: `o' = o · M + (1 − M) · bg` per channel, rounded to nearest (ties to even) and
+/// clamped to 0..=255.
 pub fn blend(frame: &mut RgbFrame, mask: &Mask, bg: [u8; 3]) -> Result<(), GuidanceError> {
     check_same_size(frame, mask)?;
-    let bgf = bg.map(f32::from);
-    for (px, &m) in frame.as_bytes_mut().chunks_exact_mut(3).zip(mask.values()) {
-        for (c, b) in px.iter_mut().zip(bgf) {
-            *c = blend_channel(*c, m, b);
-        }
+    let width = frame.width() as usize;
+    let bg_row = background_row(width, bg);
+    let mut weights = vec![0.0f32; width * 3];
+    for (px, m) in frame.as_bytes_mut().chunks_exact_mut(width * 3).zip(mask.rows()) {
+        kernels::spread3(&mut weights, m);
+        kernels::blend_channels(px, &weights, &bg_row);
     }
     Ok(())
 }
@@ -22,22 +24,17 @@ pub fn blend_into(
     bg: [u8; 3],
     out: &mut Vec<u8>,
 ) -> Result<(), GuidanceError> {
-    check_same_size(frame, mask)?;
-    let bgf = bg.map(f32::from);
-    out.resize(frame.as_bytes().len(), 0);
-    let pixels = frame.as_bytes().chunks_exact(3).zip(out.chunks_exact_mut(3));
-    for ((src, dst), &m) in pixels.zip(mask.values()) {
-        for ((d, s), b) in dst.iter_mut().zip(src).zip(bgf) {
-            *d = blend_channel(*s, m, b);
-        }
-    }
+    out.clear();
+    out.extend_from_slice(frame.as_bytes());
+    let mut copy = RgbFrame::new(frame.width(), frame.height(), std::mem::take(out))?;
+    blend(&mut copy, mask, bg)?;
+    *out = copy.into_bytes();
     Ok(())
 }
 
-#[inline(always)]
-fn blend_channel(o: u8, m: f32, bg: f32) -> u8 {
-    // `as u8` saturates, which is the clamp; + 0.5 then truncation rounds to nearest.
-    (bg + m * (f32::from(o) - bg) + 0.5) as u8
+/// The background colour repeated over one row of interleaved channels.
+pub(crate) fn background_row(width: usize, bg: [u8; 3]) -> Vec<f32> {
+    (0..width * 3).map(|i| f32::from(bg[i % 3])).collect()
 }
 
 fn check_same_size(frame: &RgbFrame, mask: &Mask) -> Result<(), GuidanceError> {

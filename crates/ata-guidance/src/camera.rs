@@ -1,4 +1,6 @@
-use nalgebra::{Isometry3, Matrix3, Matrix4, Point3, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix4, Point3, Rotation3, Translation3, UnitQuaternion, Vector3,
+};
 
 use crate::GuidanceError;
 use crate::error::require_finite;
@@ -123,6 +125,27 @@ impl CameraPose {
         Ok(Self(Isometry3::from_parts(t, UnitQuaternion::from_rotation_matrix(&rotation))))
     }
 
+    /// A camera at `eye` looking at `target`, with world `up` towards the top of the image.
+    pub fn look_at(eye: [f64; 3], target: [f64; 3], up: [f64; 3]) -> Result<Self, GuidanceError> {
+        let (eye, target, up) = (Vector3::from(eye), Vector3::from(target), Vector3::from(up));
+        let forward = target - eye;
+        let right = forward.cross(&up);
+        if forward.norm() < 1e-12 || right.norm() < 1e-12 {
+            return Err(GuidanceError::new(
+                "look_at",
+                "eye must differ from target and the view direction must not be parallel to up",
+            ));
+        }
+        let z = forward.normalize();
+        let x = right.normalize();
+        let y = z.cross(&x);
+        let r = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
+        Ok(Self(Isometry3::from_parts(
+            Translation3::from(eye),
+            UnitQuaternion::from_rotation_matrix(&r),
+        )))
+    }
+
     /// From a camera-to-world isometry.
     pub fn from_isometry(iso: Isometry3<f64>) -> Self {
         Self(iso)
@@ -208,6 +231,21 @@ mod tests {
         let (u, v) = cam.project(&Point3::new(0.1, -0.2, 2.0), 100, 80).unwrap();
         assert!((u - 55.0).abs() < 1e-12 && (v - 28.0).abs() < 1e-12);
         assert_eq!(cam.project(&Point3::new(0.0, 0.0, -1.0), 100, 80), Err(-1.0));
+    }
+
+    #[test]
+    fn look_at_uses_opencv_axes() {
+        let pose = CameraPose::look_at([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]).unwrap();
+        let cam = PinholeCamera {
+            intrinsics: Intrinsics::new(100.0, 100.0, 50.0, 50.0).unwrap(),
+            pose,
+            transform: ImageTransform::None,
+        };
+        // World +z (up) lands above the centre, world -y (right of the view) right of it.
+        let (_, v) = cam.project(&Point3::new(1.0, 0.0, 0.1), 100, 100).unwrap();
+        let (u, _) = cam.project(&Point3::new(1.0, -0.1, 0.0), 100, 100).unwrap();
+        assert!(v < 50.0 && u > 50.0);
+        assert!(CameraPose::look_at([0.0; 3], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]).is_err());
     }
 
     #[test]

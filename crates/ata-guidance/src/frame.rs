@@ -128,6 +128,11 @@ impl Mask {
         &self.values
     }
 
+    /// Rows of `width` values, top to bottom.
+    pub fn rows(&self) -> std::slice::ChunksExact<'_, f32> {
+        self.values.chunks_exact(self.width as usize)
+    }
+
     /// The value at `(row, col)`.
     pub fn at(&self, row: u32, col: u32) -> f32 {
         self.values[row as usize * self.width as usize + col as usize]

@@ -11,6 +11,7 @@ mod blend;
 mod camera;
 mod error;
 mod frame;
+mod kernels;
 mod pose;
 mod schedule;
 

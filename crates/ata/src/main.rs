@@ -1,1 +1,52 @@
-fn main() {}
+//! `ata`: ATA guidance from the command line, and the inference middleware server.
+
+mod mask;
+mod scene;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+// Frames and masks are large, short-lived buffers: mimalloc recycles them instead of returning
+// them to the kernel and page-faulting them back on the next call.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// ATtention-guided and Action-guided inference for robot policies.
+#[derive(Parser)]
+#[command(name = "ata", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Apply one guidance mask to an image file.
+    #[command(subcommand)]
+    Mask(mask::MaskCommand),
+    /// Run the inference middleware (gRPC) in front of a policy backend.
+    Serve(ata_server::ServeArgs),
+    /// Serve the deterministic mock policy as a standalone ata.v1.PolicyBackend.
+    MockBackend(ata_server::MockBackendArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Mask(cmd) => mask::run(cmd),
+        Command::Serve(args) => exit_code(ata_server::serve(args)),
+        Command::MockBackend(args) => exit_code(ata_server::mock_backend(args)),
+    }
+}
+
+/// Prints a failed server's error chain and turns it into exit status 1.
+fn exit_code<E: std::fmt::Display>(result: Result<(), E>) -> ExitCode {
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,196 @@
+use std::future::Future;
+use std::time::Duration;
+
+use ata_backend_core::{
+    ActionChunk, AttentionRequest, Backend, BackendError, BackendInfo, CameraAttention,
+    PredictRequest,
+};
+use ata_proto::v1 as pb;
+use pb::policy_backend_client::PolicyBackendClient;
+use tonic::transport::{Channel, Endpoint};
+
+use crate::convert::{
+    actions_from_proto, attention_from_proto, context_to_proto, info_from_proto,
+    observation_to_proto,
+};
+use crate::{DEFAULT_MAX_MESSAGE_BYTES, HTTP2_WINDOW, status_to_error};
+
+/// Deadlines and retry policy of a [`GrpcBackend`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct GrpcBackendOptions {
+    /// Deadline of one attempt (sent as `grpc-timeout` and enforced locally).
+    pub timeout: Duration,
+    /// TCP connect timeout.
+    pub connect_timeout: Duration,
+    /// Extra attempts after an UNAVAILABLE answer (0 = no retry).
+    pub retries: u32,
+    /// Backoff before the first retry; doubled after each, up to `backoff_max`.
+    pub backoff_initial: Duration,
+    /// Longest backoff.
+    pub backoff_max: Duration,
+    /// Largest message sent or accepted, bytes.
+    pub max_message_bytes: usize,
+}
+
+impl Default for GrpcBackendOptions {
+    /// 5 s deadline, 1 s connect timeout, 3 retries from 10 ms doubling to 200 ms, 64 MiB.
+    fn default() -> Self {
+        Self {
+            timeout: Duration::from_secs(5),
+            connect_timeout: Duration::from_secs(1),
+            retries: 3,
+            backoff_initial: Duration::from_millis(10),
+            backoff_max: Duration::from_millis(200),
+            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
+        }
+    }
+}
+
+impl GrpcBackendOptions {
+    /// The wait before retry number `attempt` (0-based).
+    pub fn backoff(&self, attempt: u32) -> Duration {
+        let factor = 1u32.checked_shl(attempt.min(30)).unwrap_or(u32::MAX);
+        self.backoff_initial.saturating_mul(factor).min(self.backoff_max)
+    }
+}
+
+/// A remote `ata.v1.PolicyBackend`. The channel connects lazily and reconnects by itself
+/// after the server goes away; calls fail fast with UNAVAILABLE while it is down.
+#[derive(Clone)]
+pub struct GrpcBackend {
+    client: PolicyBackendClient<Channel>,
+    options: GrpcBackendOptions,
+    target: String,
+}
+
+impl std::fmt::Debug for GrpcBackend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GrpcBackend").field("target", &self.target).finish_non_exhaustive()
+    }
+}
+
+impl GrpcBackend {
+    /// A backend at `target` (`http://host:port`, or `host:port`). Does not connect yet.
+    pub fn connect_lazy(target: &str, options: GrpcBackendOptions) -> Result<Self, BackendError> {
+        let uri =
+            if target.contains("://") { target.to_string() } else { format!("http://{target}") };
+        let endpoint = Endpoint::from_shared(uri.clone())
+            .map_err(|e| BackendError::Internal(format!("backend address {target:?}: {e}")))?
+            .connect_timeout(options.connect_timeout)
+            .tcp_nodelay(true)
+            .initial_stream_window_size(HTTP2_WINDOW)
+            .initial_connection_window_size(HTTP2_WINDOW * 2)
+            .http2_keep_alive_interval(Duration::from_secs(30))
+            .keep_alive_while_idle(true);
+        let client = PolicyBackendClient::new(endpoint.connect_lazy())
+            .max_decoding_message_size(options.max_message_bytes)
+            .max_encoding_message_size(options.max_message_bytes);
+        Ok(Self { client, options, target: uri })
+    }
+
+    /// The target URI.
+    pub fn target(&self) -> &str {
+        &self.target
+    }
+
+    async fn call<Req, Resp, F, Fut>(
+        &self,
+        method: &'static str,
+        message: Req,
+        f: F,
+    ) -> Result<Resp, BackendError>
+    where
+        Req: Clone,
+        F: Fn(PolicyBackendClient<Channel>, tonic::Request<Req>) -> Fut,
+        Fut: Future<Output = Result<tonic::Response<Resp>, tonic::Status>>,
+    {
+        let timeout = self.options.timeout;
+        let mut attempt = 0u32;
+        loop {
+            let mut request = tonic::Request::new(message.clone());
+            request.set_timeout(timeout);
+            let error = match tokio::time::timeout(timeout, f(self.client.clone(), request)).await {
+                Ok(Ok(response)) => return Ok(response.into_inner()),
+                Ok(Err(status)) => status_to_error(&status),
+                Err(_) => BackendError::DeadlineExceeded(format!(
+                    "{method} at {}: no answer within {timeout:?}",
+                    self.target
+                )),
+            };
+            if error.is_retryable() && attempt < self.options.retries {
+                let wait = self.options.backoff(attempt);
+                tracing::debug!(method, attempt, ?wait, %error, "retrying backend call");
+                tokio::time::sleep(wait).await;
+                attempt += 1;
+                continue;
+            }
+            return Err(match error {
+                BackendError::Unavailable(m) => BackendError::Unavailable(format!(
+                    "{method} at {} failed after {} attempt(s): {m}",
+                    self.target,
+                    attempt + 1
+                )),
+                other => other,
+            });
+        }
+    }
+}
+
+#[async_trait::async_trait]
+impl Backend for GrpcBackend {
+    async fn info(&self) -> Result<BackendInfo, BackendError> {
+        let info = self
+            .call("Info", pb::InfoRequest {}, |mut c, r| async move { c.info(r).await })
+            .await?;
+        let info = info_from_proto(info);
+        info.validate()?;
+        Ok(info)
+    }
+
+    async fn predict(&self, request: PredictRequest<'_>) -> Result<ActionChunk, BackendError> {
+        let message = pb::PredictRequest {
+            observation: Some(observation_to_proto(request.observation)),
+            context: Some(context_to_proto(request.context)),
+        };
+        let out =
+            self.call("Predict", message, |mut c, r| async move { c.predict(r).await }).await?;
+        out.actions
+            .map(actions_from_proto)
+            .ok_or_else(|| BackendError::Internal("Predict answered without `actions`".into()))
+    }
+
+    async fn attention(
+        &self,
+        request: AttentionRequest<'_>,
+    ) -> Result<Vec<CameraAttention>, BackendError> {
+        let message = pb::AttentionRequest {
+            observation: Some(observation_to_proto(request.observation)),
+            layer: request.layer,
+            cameras: request.cameras.to_vec(),
+            per_head: request.per_head,
+            context: Some(context_to_proto(request.context)),
+        };
+        let out =
+            self.call("Attention", message, |mut c, r| async move { c.attention(r).await }).await?;
+        Ok(out.cameras.into_iter().map(attention_from_proto).collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_and_caps() {
+        let o = GrpcBackendOptions::default();
+        assert_eq!(o.backoff(0), Duration::from_millis(10));
+        assert_eq!(o.backoff(1), Duration::from_millis(20));
+        assert_eq!(o.backoff(10), Duration::from_millis(200));
+        assert_eq!(o.backoff(u32::MAX), Duration::from_millis(200));
+    }
+
+    #[test]
+    fn bad_addresses_are_errors_not_panics() {
+        assert!(GrpcBackend::connect_lazy("http://[::1", GrpcBackendOptions::default()).is_err());
+    }
+}

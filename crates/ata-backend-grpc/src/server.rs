@@ -1,0 +1,170 @@
+use std::future::Future;
+use std::sync::Arc;
+
+use ata_backend_core::{AttentionRequest, Backend, PredictRequest};
+use ata_proto::v1 as pb;
+use pb::policy_backend_server::{PolicyBackend, PolicyBackendServer};
+use tokio::net::TcpListener;
+use tonic::{Request, Response, Status};
+
+use crate::convert::{
+    DecodeLimits, actions_to_proto, attention_to_proto, context_from_proto, info_to_proto,
+    observation_from_proto,
+};
+use crate::{DEFAULT_MAX_MESSAGE_BYTES, error_to_status, server_builder};
+
+/// Serves any [`Backend`] as `ata.v1.PolicyBackend`. Incoming observations are validated like
+/// the middleware's (JPEG/PNG accepted too).
+pub struct BackendService {
+    backend: Arc<dyn Backend>,
+    limits: DecodeLimits,
+}
+
+impl BackendService {
+    /// Wraps `backend`.
+    pub fn new(backend: Arc<dyn Backend>, limits: DecodeLimits) -> Self {
+        Self { backend, limits }
+    }
+
+    fn observation(
+        &self,
+        obs: Option<pb::Observation>,
+    ) -> Result<ata_backend_core::Observation, Status> {
+        let obs = obs.ok_or_else(|| Status::invalid_argument("observation: is required"))?;
+        observation_from_proto(obs, &self.limits)
+            .map_err(|e| Status::invalid_argument(e.within("observation").to_string()))
+    }
+}
+
+#[tonic::async_trait]
+impl PolicyBackend for BackendService {
+    async fn info(
+        &self,
+        _request: Request<pb::InfoRequest>,
+    ) -> Result<Response<pb::BackendInfo>, Status> {
+        let info = self.backend.info().await.map_err(|e| error_to_status(&e))?;
+        Ok(Response::new(info_to_proto(&info)))
+    }
+
+    async fn predict(
+        &self,
+        request: Request<pb::PredictRequest>,
+    ) -> Result<Response<pb::PredictResponse>, Status> {
+        let r = request.into_inner();
+        let observation = self.observation(r.observation)?;
+        let context = context_from_proto(r.context);
+        let actions = self
+            .backend
+            .predict(PredictRequest { observation: &observation, context: &context })
+            .await
+            .map_err(|e| error_to_status(&e))?;
+        Ok(Response::new(pb::PredictResponse { actions: Some(actions_to_proto(&actions)) }))
+    }
+
+    async fn attention(
+        &self,
+        request: Request<pb::AttentionRequest>,
+    ) -> Result<Response<pb::AttentionResponse>, Status> {
+        let r = request.into_inner();
+        let observation = self.observation(r.observation)?;
+        let context = context_from_proto(r.context);
+        let grids = self
+            .backend
+            .attention(AttentionRequest {
+                observation: &observation,
+                layer: r.layer,
+                cameras: &r.cameras,
+                per_head: r.per_head,
+                context: &context,
+            })
+            .await
+            .map_err(|e| error_to_status(&e))?;
+        Ok(Response::new(pb::AttentionResponse {
+            cameras: grids.iter().map(attention_to_proto).collect(),
+        }))
+    }
+}
+
+/// The tonic service for `backend`, with 64 MiB message limits.
+pub fn policy_backend_server(
+    backend: Arc<dyn Backend>,
+    limits: DecodeLimits,
+) -> PolicyBackendServer<BackendService> {
+    PolicyBackendServer::new(BackendService::new(backend, limits))
+        .max_decoding_message_size(DEFAULT_MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(DEFAULT_MAX_MESSAGE_BYTES)
+}
+
+/// Serves `backend` on `listener` until `shutdown` resolves, then finishes in-flight calls.
+pub async fn serve_backend(
+    listener: TcpListener,
+    backend: Arc<dyn Backend>,
+    limits: DecodeLimits,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<(), tonic::transport::Error> {
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    server_builder()
+        .add_service(policy_backend_server(backend, limits))
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{GrpcBackend, GrpcBackendOptions};
+    use ata_backend_core::{CallContext, CameraInput, Observation, RgbImage};
+    use ata_backend_mock::MockBackend;
+
+    #[tokio::test]
+    async fn mock_over_loopback_matches_in_process() {
+        let mock = Arc::new(MockBackend::default());
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let server =
+            tokio::spawn(serve_backend(listener, mock.clone(), DecodeLimits::default(), async {
+                let _ = rx.await;
+            }));
+        let remote =
+            GrpcBackend::connect_lazy(&addr.to_string(), GrpcBackendOptions::default()).unwrap();
+        assert_eq!(remote.info().await.unwrap(), mock.info().await.unwrap());
+        let obs = Observation {
+            cameras: vec![CameraInput {
+                name: "agentview".into(),
+                image: RgbImage::new(224, 224, vec![3u8; 224 * 224 * 3]).unwrap(),
+                camera: None,
+            }],
+            instruction: "go".into(),
+            ..Default::default()
+        };
+        let ctx = CallContext { episode_id: "e".into(), step: 4 };
+        let req = PredictRequest { observation: &obs, context: &ctx };
+        assert_eq!(remote.predict(req).await.unwrap(), mock.predict(req).await.unwrap());
+        let cams = vec!["wrist".to_string()];
+        let areq = AttentionRequest {
+            observation: &obs,
+            layer: 1,
+            cameras: &cams,
+            per_head: false,
+            context: &ctx,
+        };
+        assert_eq!(remote.attention(areq).await.unwrap(), mock.attention(areq).await.unwrap());
+        // Errors keep their class across the wire.
+        mock.control().fail_next_predict(1, ata_backend_core::BackendError::Internal("x".into()));
+        assert!(matches!(
+            remote.predict(req).await,
+            Err(ata_backend_core::BackendError::Internal(_))
+        ));
+        let bad = AttentionRequest { layer: 99, ..areq };
+        assert!(matches!(
+            remote.attention(bad).await,
+            Err(ata_backend_core::BackendError::InvalidInput { .. })
+        ));
+        tx.send(()).unwrap();
+        server.await.unwrap().unwrap();
+        // Server gone: UNAVAILABLE after the bounded retries.
+        let err = remote.info().await.unwrap_err();
+        assert!(err.is_retryable(), "{err}");
+    }
+}

@@ -1,0 +1,386 @@
+//! Configuration: defaults, then a TOML file, then environment variables and flags.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use ata_guidance::{ActionCone, AttentionFrequency, preset};
+use serde::{Deserialize, Serialize};
+
+use crate::guidance::{FailMode, Fixed, Overrides};
+
+/// Log output format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum LogFormat {
+    /// Human-readable lines.
+    #[default]
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
+/// Default guidance (`[guidance]` in the TOML file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GuidanceSection {
+    /// Preset name, or `none`.
+    pub preset: String,
+    /// Overrides the preset's frequency: `never`, `once` or n.
+    pub attention_freq: Option<String>,
+    /// Overrides the preset's layer.
+    pub layer: Option<u32>,
+    /// Overrides the preset's `i_act` (negative: off).
+    pub action_step: Option<i64>,
+    /// Guided cameras; empty = the backend's first camera.
+    pub cameras: Vec<String>,
+    /// Probe failure policy.
+    pub fail_mode: FailMode,
+    /// Probe budget, milliseconds.
+    pub probe_budget_ms: u32,
+    /// Cone opening, degrees.
+    pub alpha_deg: f64,
+    /// Cone length, metres.
+    pub z_depth: f64,
+    /// Cone axis in the end-effector frame.
+    pub tool_axis: [f64; 3],
+    /// Blend background RGB.
+    pub background: [u8; 3],
+    /// Ask backends for per-head attention (averaged by the middleware).
+    pub per_head: bool,
+    /// Blur ablation: `never`, `first`, `random:P:SEED`.
+    pub blur: String,
+}
+
+impl Default for GuidanceSection {
+    fn default() -> Self {
+        Self {
+            preset: "openvla-libero-spatial".into(),
+            attention_freq: None,
+            layer: None,
+            action_step: None,
+            cameras: Vec::new(),
+            fail_mode: FailMode::Open,
+            probe_budget_ms: 1000,
+            alpha_deg: ActionCone::DEFAULT_ALPHA_DEG,
+            z_depth: 0.1,
+            tool_axis: [0.0, 0.0, 1.0],
+            background: ata_guidance::DEFAULT_BACKGROUND,
+            per_head: false,
+            blur: "never".into(),
+        }
+    }
+}
+
+/// The built-in mock backend (`[mock]`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MockSection {
+    /// Added latency of each predict, microseconds.
+    pub predict_latency_us: u64,
+    /// Added latency of each attention probe, microseconds.
+    pub attention_latency_us: u64,
+}
+
+/// The whole server configuration. Every field has a working default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// gRPC listen address.
+    pub listen: SocketAddr,
+    /// Prometheus `/metrics` HTTP listen address; empty or `off` disables it.
+    pub metrics_listen: String,
+    /// `mock` (built-in), or a remote PolicyBackend: `grpc://host:port` / `http://host:port`.
+    pub backend: String,
+    /// Deadline of each backend call, milliseconds.
+    pub backend_timeout_ms: u64,
+    /// Retries of a backend call answered UNAVAILABLE.
+    pub backend_retries: u32,
+    /// Most open episodes.
+    pub max_episodes: u32,
+    /// Idle episodes are closed after this many seconds.
+    pub episode_idle_ttl_s: u64,
+    /// Largest frame, width × height.
+    pub max_pixels: u64,
+    /// Largest gRPC message, bytes.
+    pub max_message_bytes: usize,
+    /// How often the backend's health is checked, milliseconds.
+    pub health_interval_ms: u64,
+    /// Longest wait for in-flight calls at shutdown, seconds.
+    pub shutdown_grace_s: u64,
+    /// Log format.
+    pub log_format: LogFormat,
+    /// Log filter (`RUST_LOG` syntax); `RUST_LOG` wins when set.
+    pub log_filter: String,
+    /// Default guidance.
+    pub guidance: GuidanceSection,
+    /// Built-in mock backend settings.
+    pub mock: MockSection,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            metrics_listen: "127.0.0.1:9464".into(),
+            backend: "mock".into(),
+            backend_timeout_ms: 5000,
+            backend_retries: 3,
+            max_episodes: 1024,
+            episode_idle_ttl_s: 600,
+            max_pixels: 4096 * 4096,
+            max_message_bytes: ata_backend_grpc::DEFAULT_MAX_MESSAGE_BYTES,
+            health_interval_ms: 1000,
+            shutdown_grace_s: 30,
+            log_format: LogFormat::Text,
+            log_filter: "info".into(),
+            guidance: GuidanceSection::default(),
+            mock: MockSection::default(),
+        }
+    }
+}
+
+/// `ata serve`: flags and environment variables override the TOML file, which overrides the
+/// defaults.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ServeArgs {
+    /// TOML configuration file (see `--print-config` for every key and its default).
+    #[arg(long, env = "ATA_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// gRPC listen address.
+    #[arg(long, env = "ATA_LISTEN")]
+    pub listen: Option<SocketAddr>,
+    /// Prometheus /metrics listen address (`off` disables).
+    #[arg(long, env = "ATA_METRICS_LISTEN")]
+    pub metrics_listen: Option<String>,
+    /// Policy backend: `mock`, or `grpc://host:port` for a remote ata.v1.PolicyBackend.
+    #[arg(long, env = "ATA_BACKEND")]
+    pub backend: Option<String>,
+    /// Default guidance preset (paper configuration) or `none`.
+    #[arg(long, env = "ATA_PRESET")]
+    pub preset: Option<String>,
+    /// Camera(s) that get guidance (comma-separated; default: the backend's first camera).
+    #[arg(long = "guide-cameras", env = "ATA_GUIDE_CAMERAS", value_delimiter = ',')]
+    pub guide_cameras: Option<Vec<String>>,
+    /// Attention-guided frequency: `never`, `once` or n.
+    #[arg(long, env = "ATA_ATTENTION_FREQ")]
+    pub attention_freq: Option<String>,
+    /// Probed decoder layer.
+    #[arg(long, env = "ATA_LAYER")]
+    pub layer: Option<u32>,
+    /// Action-guided step i_act (negative: off).
+    #[arg(long, env = "ATA_ACTION_STEP", allow_hyphen_values = true)]
+    pub action_step: Option<i64>,
+    /// Probe failure policy.
+    #[arg(long, env = "ATA_FAIL_MODE", value_enum)]
+    pub fail_mode: Option<FailMode>,
+    /// Attention probe time budget, milliseconds.
+    #[arg(long, env = "ATA_PROBE_BUDGET_MS")]
+    pub probe_budget_ms: Option<u32>,
+    /// Most open episodes.
+    #[arg(long, env = "ATA_MAX_EPISODES")]
+    pub max_episodes: Option<u32>,
+    /// Idle episode TTL, seconds.
+    #[arg(long, env = "ATA_EPISODE_IDLE_TTL_S")]
+    pub episode_idle_ttl_s: Option<u64>,
+    /// Largest frame, width × height pixels.
+    #[arg(long, env = "ATA_MAX_PIXELS")]
+    pub max_pixels: Option<u64>,
+    /// Backend call deadline, milliseconds.
+    #[arg(long, env = "ATA_BACKEND_TIMEOUT_MS")]
+    pub backend_timeout_ms: Option<u64>,
+    /// Retries of a backend call answered UNAVAILABLE.
+    #[arg(long, env = "ATA_BACKEND_RETRIES")]
+    pub backend_retries: Option<u32>,
+    /// Log format.
+    #[arg(long, env = "ATA_LOG_FORMAT", value_enum)]
+    pub log_format: Option<LogFormat>,
+    /// Log filter, e.g. `info,ata_server=debug` (`RUST_LOG` wins when set).
+    #[arg(long, env = "ATA_LOG")]
+    pub log: Option<String>,
+    /// Print the resolved configuration as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+}
+
+impl Config {
+    /// Defaults, then `args.config` (if any), then the flags / environment in `args`.
+    pub fn load(args: &ServeArgs) -> anyhow::Result<Self> {
+        let mut c = match &args.config {
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading config file {}", path.display()))?;
+                Self::from_toml(&text).with_context(|| format!("in {}", path.display()))?
+            }
+            None => Self::default(),
+        };
+        macro_rules! set {
+            ($($arg:ident => $($field:ident).+),* $(,)?) => {
+                $(if let Some(v) = &args.$arg { c.$($field).+ = v.clone().into(); })*
+            };
+        }
+        set!(listen => listen, metrics_listen => metrics_listen, backend => backend,
+            preset => guidance.preset, max_episodes => max_episodes,
+            episode_idle_ttl_s => episode_idle_ttl_s, max_pixels => max_pixels,
+            backend_timeout_ms => backend_timeout_ms, backend_retries => backend_retries,
+            log_format => log_format, log => log_filter, fail_mode => guidance.fail_mode,
+            probe_budget_ms => guidance.probe_budget_ms, guide_cameras => guidance.cameras);
+        if args.attention_freq.is_some() {
+            c.guidance.attention_freq = args.attention_freq.clone();
+        }
+        if args.layer.is_some() {
+            c.guidance.layer = args.layer;
+        }
+        if args.action_step.is_some() {
+            c.guidance.action_step = args.action_step;
+        }
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Parses a TOML document (unknown keys are errors).
+    pub fn from_toml(text: &str) -> anyhow::Result<Self> {
+        Ok(toml::from_str(text)?)
+    }
+
+    /// The resolved configuration as TOML.
+    pub fn to_toml(&self) -> anyhow::Result<String> {
+        Ok(toml::to_string_pretty(self)?)
+    }
+
+    /// Checks everything that does not need the backend's description.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let g = &self.guidance;
+        if g.preset != "none" {
+            preset(&g.preset).map_err(|e| anyhow::anyhow!("guidance.{e}"))?;
+        }
+        if let Some(f) = &g.attention_freq {
+            AttentionFrequency::parse(f).map_err(|e| anyhow::anyhow!("guidance.{e}"))?;
+        }
+        ActionCone::new(g.tool_axis, g.z_depth, g.alpha_deg)
+            .map_err(|e| anyhow::anyhow!("guidance.{e}"))?;
+        if g.probe_budget_ms == 0 {
+            bail!("guidance.probe_budget_ms: must be > 0");
+        }
+        if self.max_episodes == 0 {
+            bail!("max_episodes: must be > 0");
+        }
+        if self.max_pixels == 0 {
+            bail!("max_pixels: must be > 0");
+        }
+        if self.backend_timeout_ms == 0 {
+            bail!("backend_timeout_ms: must be > 0");
+        }
+        BackendSpec::parse(&self.backend)?;
+        self.metrics_addr()?;
+        Ok(())
+    }
+
+    /// The metrics address, or `None` when disabled.
+    pub fn metrics_addr(&self) -> anyhow::Result<Option<SocketAddr>> {
+        match self.metrics_listen.trim() {
+            "" | "off" | "none" => Ok(None),
+            a => Ok(Some(a.parse().with_context(|| format!("metrics_listen: bad address {a:?}"))?)),
+        }
+    }
+
+    /// Server-only guidance settings.
+    pub fn fixed(&self) -> Fixed {
+        Fixed {
+            tool_axis: self.guidance.tool_axis,
+            background: self.guidance.background,
+            per_head: self.guidance.per_head,
+        }
+    }
+
+    /// The `[guidance]` section as overrides of the baseline.
+    pub fn overrides(&self) -> Overrides {
+        let g = &self.guidance;
+        Overrides {
+            preset: Some(g.preset.clone()),
+            attention_freq: g.attention_freq.clone(),
+            layer: g.layer,
+            action_step: g.action_step,
+            cameras: (!g.cameras.is_empty()).then(|| g.cameras.clone()),
+            fail_mode: Some(g.fail_mode),
+            probe_budget_ms: Some(g.probe_budget_ms),
+            alpha_deg: Some(g.alpha_deg),
+            z_depth: Some(g.z_depth),
+            blur: Some(g.blur.clone()),
+        }
+    }
+}
+
+/// Which backend `backend = ...` names.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum BackendSpec {
+    /// The built-in deterministic mock.
+    Mock,
+    /// A remote PolicyBackend at this URI.
+    Grpc(String),
+}
+
+impl BackendSpec {
+    /// Parses `mock`, `grpc://host:port`, `http://host:port`.
+    pub fn parse(text: &str) -> anyhow::Result<Self> {
+        let t = text.trim();
+        if t == "mock" {
+            return Ok(Self::Mock);
+        }
+        if let Some(rest) = t.strip_prefix("grpc://") {
+            return Ok(Self::Grpc(format!("http://{rest}")));
+        }
+        if t.starts_with("http://") {
+            return Ok(Self::Grpc(t.to_string()));
+        }
+        if t.starts_with("onnx:") {
+            bail!("backend: the embedded ONNX backend is not available in this build yet");
+        }
+        bail!("backend: must be `mock` or `grpc://host:port`, got {t:?}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn file_then_flags() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ata.toml");
+        std::fs::write(
+            &path,
+            "listen = \"127.0.0.1:6000\"\nmax_episodes = 3\n[guidance]\npreset = \"hybridvla-rlbench\"\ncameras = [\"wrist\"]\n",
+        )
+        .unwrap();
+        let args = ServeArgs {
+            config: Some(path),
+            max_episodes: Some(9),
+            action_step: Some(-1),
+            ..Default::default()
+        };
+        let c = Config::load(&args).unwrap();
+        assert_eq!(c.listen.port(), 6000);
+        assert_eq!(c.max_episodes, 9);
+        assert_eq!(c.guidance.preset, "hybridvla-rlbench");
+        assert_eq!(c.guidance.cameras, vec!["wrist"]);
+        assert_eq!(c.guidance.action_step, Some(-1));
+        let round = Config::from_toml(&c.to_toml().unwrap()).unwrap();
+        assert_eq!(round, c);
+    }
+
+    #[test]
+    fn bad_config_is_an_error() {
+        assert!(Config::from_toml("nope = 1").is_err());
+        let mut c = Config::default();
+        c.guidance.preset = "bogus".into();
+        assert!(c.validate().unwrap_err().to_string().contains("guidance.preset"));
+        c = Config { backend: "tcp://x".into(), ..Config::default() };
+        assert!(c.validate().is_err());
+        assert_eq!(
+            BackendSpec::parse("grpc://h:1").unwrap(),
+            BackendSpec::Grpc("http://h:1".into())
+        );
+        assert!(Config::default().validate().is_ok());
+    }
+}

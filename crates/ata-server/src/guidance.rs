@@ -1,0 +1,314 @@
+//! Resolved guidance settings: the server default, per-episode and per-request overrides.
+
+use std::time::Duration;
+
+use ata_backend_core::{BackendInfo, GuidanceError};
+use ata_guidance::{ActionCone, AttentionFrequency, BlurSchedule, Schedule, preset};
+use ata_proto::v1 as pb;
+use serde::{Deserialize, Serialize};
+
+/// What to do when the attention probe fails or runs past its budget.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum FailMode {
+    /// Forward the unguided frame, report it, count it.
+    #[default]
+    Open,
+    /// Fail the call.
+    Closed,
+}
+
+/// Optional changes to guidance, from the config file, `StartEpisode` or a stateless `Act`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Overrides {
+    /// Preset name (or `none`), applied first.
+    pub preset: Option<String>,
+    /// `never`, `once` or a positive integer.
+    pub attention_freq: Option<String>,
+    /// Probed layer.
+    pub layer: Option<u32>,
+    /// `i_act`; negative disables.
+    pub action_step: Option<i64>,
+    /// Guided cameras.
+    pub cameras: Option<Vec<String>>,
+    /// Fail mode.
+    pub fail_mode: Option<FailMode>,
+    /// Probe budget, ms.
+    pub probe_budget_ms: Option<u32>,
+    /// Cone opening, degrees.
+    pub alpha_deg: Option<f64>,
+    /// Cone length, metres.
+    pub z_depth: Option<f64>,
+    /// Blur ablation.
+    pub blur: Option<String>,
+}
+
+impl From<&pb::GuidanceOverrides> for Overrides {
+    fn from(o: &pb::GuidanceOverrides) -> Self {
+        let fail_mode = match pb::FailMode::try_from(o.fail_mode) {
+            Ok(pb::FailMode::Open) => Some(FailMode::Open),
+            Ok(pb::FailMode::Closed) => Some(FailMode::Closed),
+            _ => None,
+        };
+        Self {
+            preset: o.preset.clone(),
+            attention_freq: o.attention_freq.clone(),
+            layer: o.layer,
+            action_step: o.action_step,
+            cameras: o.cameras.as_ref().map(|c| c.names.clone()),
+            fail_mode,
+            probe_budget_ms: o.probe_budget_ms,
+            alpha_deg: o.alpha_deg,
+            z_depth: o.z_depth,
+            blur: o.blur.clone(),
+        }
+    }
+}
+
+/// Guidance in force for an episode or call, validated against the backend.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Guidance {
+    /// Preset it started from (`none` when none).
+    pub preset: String,
+    /// When each strategy fires.
+    pub schedule: Schedule,
+    /// Guided cameras (all known to the backend).
+    pub cameras: Vec<String>,
+    /// Probe failure policy.
+    pub fail_mode: FailMode,
+    /// Probe time budget.
+    pub probe_budget: Duration,
+    /// The action cone.
+    pub cone: ActionCone,
+    /// Blend background.
+    pub background: [u8; 3],
+    /// Ask the backend for per-head grids.
+    pub per_head: bool,
+    blur_text: String,
+}
+
+/// Server-only guidance settings (not overridable per episode).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fixed {
+    /// Tool axis of the cone in the end-effector frame.
+    pub tool_axis: [f64; 3],
+    /// Blend background.
+    pub background: [u8; 3],
+    /// Ask for per-head grids.
+    pub per_head: bool,
+}
+
+fn parse_blur(text: &str) -> Result<BlurSchedule, GuidanceError> {
+    let bad = || {
+        GuidanceError::new(
+            "blur",
+            format!("must be `never`, `first` or `random:P:SEED` with P in [0, 1], got {text:?}"),
+        )
+    };
+    match text.trim() {
+        "never" | "" => Ok(BlurSchedule::Never),
+        "first" => Ok(BlurSchedule::FirstFrame),
+        other => {
+            let mut parts = other.split(':');
+            match (parts.next(), parts.next(), parts.next(), parts.next()) {
+                (Some("random"), Some(p), Some(seed), None) => {
+                    let probability: f64 = p.parse().map_err(|_| bad())?;
+                    let seed: u64 = seed.parse().map_err(|_| bad())?;
+                    if !(0.0..=1.0).contains(&probability) {
+                        return Err(bad());
+                    }
+                    Ok(BlurSchedule::Random { probability, seed })
+                }
+                _ => Err(bad()),
+            }
+        }
+    }
+}
+
+fn freq_text(f: AttentionFrequency) -> String {
+    match f {
+        AttentionFrequency::Never => "never".into(),
+        AttentionFrequency::Once => "once".into(),
+        AttentionFrequency::Every(n) => n.to_string(),
+    }
+}
+
+impl Guidance {
+    /// No guidance, the cone along +z with the paper's 150° and 0.1 m, the first backend camera.
+    pub fn baseline(fixed: &Fixed, info: &BackendInfo) -> Result<Self, GuidanceError> {
+        Ok(Self {
+            preset: "none".into(),
+            schedule: Schedule::BASELINE,
+            cameras: info.cameras.first().map(|c| vec![c.name.clone()]).unwrap_or_default(),
+            fail_mode: FailMode::Open,
+            probe_budget: Duration::from_millis(1000),
+            cone: ActionCone::new(fixed.tool_axis, 0.1, ActionCone::DEFAULT_ALPHA_DEG)
+                .map_err(|e| e.within("guidance"))?,
+            background: fixed.background,
+            per_head: fixed.per_head,
+            blur_text: "never".into(),
+        })
+    }
+
+    /// A copy with `o` applied (preset first) and checked against `info`. Error fields are
+    /// the override names (`layer`, `cameras`, ...).
+    pub fn with(&self, o: &Overrides, info: &BackendInfo) -> Result<Self, GuidanceError> {
+        let mut g = self.clone();
+        if let Some(name) = &o.preset {
+            if name == "none" {
+                g.schedule = Schedule::BASELINE;
+            } else {
+                g.schedule = preset(name)?.schedule;
+            }
+            g.preset = name.clone();
+        }
+        if let Some(f) = &o.attention_freq {
+            g.schedule.attention = AttentionFrequency::parse(f)?;
+        }
+        if let Some(layer) = o.layer {
+            g.schedule.layer = layer;
+        }
+        if let Some(step) = o.action_step {
+            g.schedule.action_step = u64::try_from(step).ok();
+        }
+        if let Some(cams) = &o.cameras {
+            g.cameras = cams.clone();
+        }
+        if let Some(m) = o.fail_mode {
+            g.fail_mode = m;
+        }
+        if let Some(ms) = o.probe_budget_ms {
+            if ms == 0 {
+                return Err(GuidanceError::new("probe_budget_ms", "must be > 0"));
+            }
+            g.probe_budget = Duration::from_millis(u64::from(ms));
+        }
+        if o.alpha_deg.is_some() || o.z_depth.is_some() {
+            g.cone = ActionCone::new(
+                g.cone.tool_axis(),
+                o.z_depth.unwrap_or(g.cone.z_depth()),
+                o.alpha_deg.unwrap_or(g.cone.alpha_deg()),
+            )?;
+        }
+        if let Some(b) = &o.blur {
+            g.schedule.blur = parse_blur(b)?;
+            g.blur_text = b.trim().to_string();
+        }
+        g.check(info)?;
+        Ok(g)
+    }
+
+    fn check(&self, info: &BackendInfo) -> Result<(), GuidanceError> {
+        if self.schedule.attention != AttentionFrequency::Never
+            && info.num_layers > 0
+            && self.schedule.layer >= info.num_layers
+        {
+            return Err(GuidanceError::new(
+                "layer",
+                format!(
+                    "layer {} out of range: the backend has {} layers (0..{})",
+                    self.schedule.layer,
+                    info.num_layers,
+                    info.num_layers - 1
+                ),
+            ));
+        }
+        for (i, c) in self.cameras.iter().enumerate() {
+            if info.camera(c).is_none() {
+                let known: Vec<_> = info.cameras.iter().map(|c| c.name.as_str()).collect();
+                return Err(GuidanceError::new(
+                    format!("cameras[{i}]"),
+                    format!("unknown camera {c:?}; the backend has: {}", known.join(", ")),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The wire form.
+    pub fn to_proto(&self) -> pb::GuidanceConfig {
+        pb::GuidanceConfig {
+            preset: self.preset.clone(),
+            attention_freq: freq_text(self.schedule.attention),
+            layer: self.schedule.layer,
+            action_step: self
+                .schedule
+                .action_step
+                .and_then(|s| i64::try_from(s).ok())
+                .unwrap_or(-1),
+            cameras: self.cameras.clone(),
+            fail_mode: match self.fail_mode {
+                FailMode::Open => pb::FailMode::Open as i32,
+                FailMode::Closed => pb::FailMode::Closed as i32,
+            },
+            probe_budget_ms: u32::try_from(self.probe_budget.as_millis()).unwrap_or(u32::MAX),
+            alpha_deg: self.cone.alpha_deg(),
+            z_depth: self.cone.z_depth(),
+            blur: self.blur_text.clone(),
+            background: self.background.iter().map(|&v| u32::from(v)).collect(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ata_backend_mock::MockBackend;
+
+    fn info() -> BackendInfo {
+        futures_lite(MockBackend::default())
+    }
+
+    fn futures_lite(m: MockBackend) -> BackendInfo {
+        let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+        rt.block_on(ata_backend_core::Backend::info(&m)).unwrap()
+    }
+
+    fn fixed() -> Fixed {
+        Fixed { tool_axis: [0.0, 0.0, 1.0], background: [128; 3], per_head: false }
+    }
+
+    #[test]
+    fn presets_and_overrides() {
+        let info = info();
+        let base = Guidance::baseline(&fixed(), &info).unwrap();
+        assert_eq!(base.cameras, vec!["agentview"]);
+        let o = Overrides { preset: Some("openvla-libero-goal".into()), ..Default::default() };
+        let g = base.with(&o, &info).unwrap();
+        assert_eq!((g.schedule.layer, g.schedule.action_step), (5, Some(80)));
+        let o = Overrides {
+            attention_freq: Some("once".into()),
+            action_step: Some(-1),
+            cameras: Some(vec!["wrist".into()]),
+            blur: Some("random:0.5:3".into()),
+            ..Default::default()
+        };
+        let g2 = g.with(&o, &info).unwrap();
+        assert_eq!(g2.schedule.action_step, None);
+        assert_eq!(g2.to_proto().action_step, -1);
+        assert_eq!(g2.to_proto().attention_freq, "once");
+        assert_eq!(g2.to_proto().blur, "random:0.5:3");
+    }
+
+    #[test]
+    fn bad_overrides_name_the_field() {
+        let info = info();
+        let base = Guidance::baseline(&fixed(), &info).unwrap();
+        let field = |o: Overrides| base.with(&o, &info).unwrap_err().field;
+        assert_eq!(field(Overrides { preset: Some("x".into()), ..Default::default() }), "preset");
+        let o =
+            Overrides { attention_freq: Some("1".into()), layer: Some(32), ..Default::default() };
+        assert_eq!(field(o), "layer");
+        let o = Overrides { cameras: Some(vec!["top".into()]), ..Default::default() };
+        assert_eq!(field(o), "cameras[0]");
+        assert_eq!(field(Overrides { z_depth: Some(-1.0), ..Default::default() }), "z_depth");
+        assert_eq!(
+            field(Overrides { blur: Some("sometimes".into()), ..Default::default() }),
+            "blur"
+        );
+        assert_eq!(
+            field(Overrides { probe_budget_ms: Some(0), ..Default::default() }),
+            "probe_budget_ms"
+        );
+    }
+}

@@ -1,0 +1,21 @@
+//! The ata middleware: a gRPC server that applies ATA guidance between a robot controller and a policy backend.
+//!
+//! Entry points: [`serve`] (`ata serve`), [`mock_backend`] (`ata mock-backend`), and
+//! [`start`] to embed the server (tests, benchmarks).
+
+mod app;
+pub mod config;
+pub mod error;
+pub mod guidance;
+pub mod metrics;
+pub mod pipeline;
+mod run;
+mod service;
+pub mod session;
+
+pub use config::{Config, ServeArgs};
+pub use error::ServeError;
+pub use run::{
+    MockBackendArgs, RunningServer, backend_from_config, init_tracing, mock_backend, serve,
+    shutdown_signal, start,
+};

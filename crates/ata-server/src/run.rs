@@ -1,0 +1,269 @@
+//! Assembling and running the servers: middleware, metrics, the standalone mock backend.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use ata_backend_core::Backend;
+use ata_backend_grpc::{
+    DecodeLimits, GrpcBackend, GrpcBackendOptions, serve_backend, server_builder,
+};
+use ata_backend_mock::{MockBackend, MockConfig};
+use ata_proto::v1::ata_service_server::AtaServiceServer;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic_health::ServingStatus;
+
+use crate::app::{App, HEALTH_SERVICES};
+use crate::config::{BackendSpec, Config, LogFormat, ServeArgs};
+use crate::metrics::{Metrics, serve_metrics};
+use crate::pipeline::Pipeline;
+use crate::service::AtaServiceImpl;
+
+/// A running middleware. Dropping it does not stop it: call [`RunningServer::stop`].
+pub struct RunningServer {
+    /// The gRPC address it listens on.
+    pub addr: SocketAddr,
+    /// The `/metrics` address, when enabled.
+    pub metrics_addr: Option<SocketAddr>,
+    shutdown: watch::Sender<bool>,
+    task: JoinHandle<anyhow::Result<()>>,
+}
+
+impl RunningServer {
+    /// Starts a graceful shutdown: stop accepting, report NOT_SERVING, end episode streams
+    /// after their step in flight, finish in-flight calls (at most `shutdown_grace_s`).
+    pub fn shutdown(&self) {
+        self.shutdown.send_replace(true);
+    }
+
+    /// Waits until the server has stopped.
+    pub async fn wait(self) -> anyhow::Result<()> {
+        self.task.await.context("server task panicked")?
+    }
+
+    /// [`RunningServer::shutdown`], then [`RunningServer::wait`].
+    pub async fn stop(self) -> anyhow::Result<()> {
+        self.shutdown();
+        self.wait().await
+    }
+}
+
+async fn until_true(mut rx: watch::Receiver<bool>) {
+    shutting_down(&mut rx).await;
+}
+
+/// Resolves once the shutdown flag is set (at once if it already is).
+pub(crate) async fn shutting_down(rx: &mut watch::Receiver<bool>) {
+    let _ = rx.wait_for(|v| *v).await;
+}
+
+/// The backend `config.backend` names. Must run inside a tokio runtime.
+pub fn backend_from_config(config: &Config) -> anyhow::Result<Arc<dyn Backend>> {
+    Ok(match BackendSpec::parse(&config.backend)? {
+        BackendSpec::Mock => {
+            let mock = MockConfig {
+                predict_latency: Duration::from_micros(config.mock.predict_latency_us),
+                attention_latency: Duration::from_micros(config.mock.attention_latency_us),
+                ..MockConfig::default()
+            };
+            Arc::new(MockBackend::new(mock))
+        }
+        BackendSpec::Grpc(uri) => {
+            let options = GrpcBackendOptions {
+                timeout: Duration::from_millis(config.backend_timeout_ms),
+                retries: config.backend_retries,
+                max_message_bytes: config.max_message_bytes,
+                ..GrpcBackendOptions::default()
+            };
+            Arc::new(GrpcBackend::connect_lazy(&uri, options)?)
+        }
+    })
+}
+
+/// Binds `config.listen` (port 0 picks a free one) and starts serving with `backend`.
+pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<RunningServer> {
+    config.validate()?;
+    let listener = TcpListener::bind(config.listen)
+        .await
+        .with_context(|| format!("binding listen address {}", config.listen))?;
+    let addr = listener.local_addr()?;
+    let metrics = Arc::new(Metrics::new()?);
+    let metrics_listener = match config.metrics_addr()? {
+        Some(a) => Some(
+            TcpListener::bind(a).await.with_context(|| format!("binding metrics address {a}"))?,
+        ),
+        None => None,
+    };
+    let metrics_addr = match &metrics_listener {
+        Some(l) => Some(l.local_addr()?),
+        None => None,
+    };
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    for name in HEALTH_SERVICES {
+        health_reporter.set_service_status(name, ServingStatus::NotServing).await;
+    }
+    let (shutdown_tx, shutdown_rx) = watch::channel(false);
+    let limits = DecodeLimits { max_pixels: config.max_pixels };
+    let pipeline = Pipeline::new(backend, limits, Arc::clone(&metrics));
+    let grace = Duration::from_secs(config.shutdown_grace_s);
+    let max_message = config.max_message_bytes;
+    let app = Arc::new(App::new(
+        config,
+        pipeline,
+        Arc::clone(&metrics),
+        health_reporter,
+        shutdown_rx.clone(),
+    ));
+    if !app.refresh_backend().await {
+        tracing::warn!("the backend does not answer yet; serving NOT_SERVING until it does");
+    }
+    tokio::spawn(Arc::clone(&app).background());
+    if let Some(l) = metrics_listener {
+        tokio::spawn(serve_metrics(l, Arc::clone(&metrics), shutdown_rx.clone()));
+    }
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(ata_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(ata_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
+    let service = AtaServiceServer::new(AtaServiceImpl::new(Arc::clone(&app)))
+        .max_decoding_message_size(max_message)
+        .max_encoding_message_size(max_message);
+    let router = server_builder()
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(service);
+    let rx = shutdown_rx.clone();
+    let task = tokio::spawn(async move {
+        let serve = router
+            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), until_true(rx.clone()));
+        tokio::pin!(serve);
+        tokio::select! {
+            r = &mut serve => r.context("gRPC server failed")?,
+            _ = async { until_true(rx).await; tokio::time::sleep(grace).await } => {
+                tracing::warn!(grace_s = grace.as_secs(), "shutdown grace period over; dropping calls still in flight");
+            }
+        }
+        tracing::info!("server stopped");
+        Ok(())
+    });
+    tracing::info!(%addr, metrics = ?metrics_addr, "ata middleware listening");
+    Ok(RunningServer { addr, metrics_addr, shutdown: shutdown_tx, task })
+}
+
+/// Sets up tracing: `RUST_LOG` (or `filter`) and text or JSON lines on stderr. A second call
+/// is a no-op.
+pub fn init_tracing(format: LogFormat, filter: &str) -> anyhow::Result<()> {
+    use tracing_subscriber::EnvFilter;
+    let filter = match EnvFilter::try_from_default_env() {
+        Ok(f) => f,
+        Err(_) => EnvFilter::try_new(filter).with_context(|| format!("log filter {filter:?}"))?,
+    };
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    // An already installed subscriber (tests, embedding) is kept.
+    let _ = match format {
+        LogFormat::Json => builder.json().try_init(),
+        LogFormat::Text => builder.try_init(),
+    };
+    Ok(())
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::error!(error = %e, "cannot listen for SIGINT");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
+}
+
+/// `ata serve`: loads the configuration, serves until SIGINT/SIGTERM, drains, exits.
+pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let config = Config::load(&args)?;
+    if args.print_config {
+        print!("{}", config.to_toml()?);
+        return Ok(());
+    }
+    init_tracing(config.log_format, &config.log_filter)?;
+    runtime()?.block_on(async move {
+        let backend = backend_from_config(&config)?;
+        let server = start(config, backend).await?;
+        shutdown_signal().await;
+        tracing::info!("signal received: draining in-flight calls");
+        server.stop().await
+    })
+}
+
+/// `ata mock-backend`: the deterministic mock policy served as `ata.v1.PolicyBackend`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct MockBackendArgs {
+    /// Listen address.
+    #[arg(long, env = "ATA_MOCK_LISTEN", default_value = "127.0.0.1:50052")]
+    pub listen: SocketAddr,
+    /// Added latency of each predict, microseconds.
+    #[arg(long, default_value_t = 0)]
+    pub predict_latency_us: u64,
+    /// Added latency of each attention probe, microseconds.
+    #[arg(long, default_value_t = 0)]
+    pub attention_latency_us: u64,
+    /// Serve without the attention probe (answers UNIMPLEMENTED).
+    #[arg(long)]
+    pub no_attention: bool,
+}
+
+/// Runs the standalone mock backend until SIGINT/SIGTERM. Prints `listening on ADDR` on
+/// stdout once bound.
+pub fn mock_backend(args: MockBackendArgs) -> anyhow::Result<()> {
+    init_tracing(LogFormat::Text, "info")?;
+    runtime()?.block_on(async move {
+        let listener = TcpListener::bind(args.listen)
+            .await
+            .with_context(|| format!("binding {}", args.listen))?;
+        let addr = listener.local_addr()?;
+        let config = MockConfig {
+            predict_latency: Duration::from_micros(args.predict_latency_us),
+            attention_latency: Duration::from_micros(args.attention_latency_us),
+            supports_attention: !args.no_attention,
+            ..MockConfig::default()
+        };
+        println!("listening on {addr}");
+        use std::io::Write;
+        std::io::stdout().flush()?;
+        serve_backend(
+            listener,
+            Arc::new(MockBackend::new(config)),
+            DecodeLimits::default(),
+            shutdown_signal(),
+        )
+        .await
+        .context("mock backend server failed")
+    })
+}

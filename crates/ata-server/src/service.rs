@@ -1,0 +1,233 @@
+//! The controller-facing `ata.v1.AtaService`: unary calls and the `Episode` stream.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use ata_proto::v1 as pb;
+use pb::ata_service_server::AtaService;
+use pb::episode_request::Kind as In;
+use pb::episode_response::Kind as Out;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+use tracing::Instrument;
+
+use crate::app::App;
+use crate::error::ServeError;
+use crate::session::Session;
+
+/// The tonic handler; cheap to clone.
+#[derive(Clone)]
+pub struct AtaServiceImpl {
+    app: Arc<App>,
+}
+
+impl AtaServiceImpl {
+    pub(crate) fn new(app: Arc<App>) -> Self {
+        Self { app }
+    }
+
+    fn finish<T>(
+        &self,
+        method: &str,
+        result: Result<T, ServeError>,
+    ) -> Result<Response<T>, Status> {
+        match result {
+            Ok(v) => {
+                self.app.metrics.request(method, tonic::Code::Ok);
+                Ok(Response::new(v))
+            }
+            Err(e) => {
+                self.app.metrics.request(method, e.code());
+                tracing::debug!(method, code = ?e.code(), error = %e, "call failed");
+                Err(e.to_status())
+            }
+        }
+    }
+}
+
+#[tonic::async_trait]
+impl AtaService for AtaServiceImpl {
+    async fn describe(
+        &self,
+        _request: Request<pb::DescribeRequest>,
+    ) -> Result<Response<pb::DescribeResponse>, Status> {
+        self.finish("Describe", self.app.describe())
+    }
+
+    async fn start_episode(
+        &self,
+        request: Request<pb::StartEpisodeRequest>,
+    ) -> Result<Response<pb::StartEpisodeResponse>, Status> {
+        let result = self.app.start_episode(request.get_ref()).map(|s| pb::StartEpisodeResponse {
+            episode_id: s.id.clone(),
+            guidance: Some(s.guidance.to_proto()),
+        });
+        self.finish("StartEpisode", result)
+    }
+
+    async fn act(
+        &self,
+        request: Request<pb::ActRequest>,
+    ) -> Result<Response<pb::ActResponse>, Status> {
+        let r = request.into_inner();
+        let span = tracing::info_span!("act", episode = %r.episode_id, step = ?r.step);
+        let start = Instant::now();
+        let result = self.app.act(r, None).instrument(span.clone()).await;
+        span.in_scope(|| {
+            tracing::debug!(
+                ok = result.is_ok(),
+                total_us = start.elapsed().as_micros() as u64,
+                "act"
+            )
+        });
+        self.finish("Act", result)
+    }
+
+    type EpisodeStream = ReceiverStream<Result<pb::EpisodeResponse, Status>>;
+
+    async fn episode(
+        &self,
+        request: Request<Streaming<pb::EpisodeRequest>>,
+    ) -> Result<Response<Self::EpisodeStream>, Status> {
+        let inbound = request.into_inner();
+        let (tx, rx) = mpsc::channel(4);
+        let this = self.clone();
+        let span = tracing::info_span!("episode_stream");
+        tokio::spawn(async move { this.run_stream(inbound, tx).await }.instrument(span));
+        self.app.metrics.request("Episode", tonic::Code::Ok);
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn end_episode(
+        &self,
+        request: Request<pb::EndEpisodeRequest>,
+    ) -> Result<Response<pb::EndEpisodeResponse>, Status> {
+        self.finish("EndEpisode", self.app.end_episode(&request.get_ref().episode_id))
+    }
+}
+
+type Tx = mpsc::Sender<Result<pb::EpisodeResponse, Status>>;
+
+fn event(kind: Out) -> Result<pb::EpisodeResponse, Status> {
+    Ok(pb::EpisodeResponse { kind: Some(kind) })
+}
+
+impl AtaServiceImpl {
+    fn open(&self, start: &pb::StartEpisodeRequest) -> Result<(Arc<Session>, Out), ServeError> {
+        let s = self.app.start_episode(start)?;
+        let started = Out::Started(pb::StartEpisodeResponse {
+            episode_id: s.id.clone(),
+            guidance: Some(s.guidance.to_proto()),
+        });
+        Ok((s, started))
+    }
+
+    /// One episode over a stream: see `EpisodeRequest` in ata.proto for the protocol.
+    async fn run_stream(&self, mut inbound: Streaming<pb::EpisodeRequest>, tx: Tx) {
+        let mut shutdown = self.app.shutdown.clone();
+        let mut session: Option<Arc<Session>> = None;
+        loop {
+            let message = tokio::select! {
+                biased;
+                _ = crate::run::shutting_down(&mut shutdown) => {
+                    let _ = tx.send(Err(Status::unavailable(
+                        "server shutting down: the episode stream is closed; start a new episode",
+                    ))).await;
+                    break;
+                }
+                m = inbound.message() => m,
+            };
+            let request = match message {
+                Ok(Some(r)) => r,
+                // Half-close ends the episode; a broken stream just stops.
+                Ok(None) => {
+                    if let Some(s) = session.take()
+                        && let Ok(ended) = self.app.end_episode(&s.id)
+                    {
+                        let _ = tx.send(event(Out::Ended(ended))).await;
+                    }
+                    break;
+                }
+                Err(status) => {
+                    tracing::debug!(%status, "episode stream broken by the client");
+                    break;
+                }
+            };
+            let step = match request.kind {
+                Some(In::Start(start)) => {
+                    if session.is_some() {
+                        let e = ServeError::invalid("start", "only allowed as the first message");
+                        let _ = tx.send(Err(e.to_status())).await;
+                        break;
+                    }
+                    match self.open(&start) {
+                        Ok((s, started)) => {
+                            session = Some(s);
+                            if tx.send(event(started)).await.is_err() {
+                                break;
+                            }
+                        }
+                        Err(e) => {
+                            self.app.metrics.request("Episode.start", e.code());
+                            let _ = tx.send(Err(e.to_status())).await;
+                            break;
+                        }
+                    }
+                    continue;
+                }
+                Some(In::Act(act)) => act,
+                Some(In::End(_)) => {
+                    if let Some(s) = session.take() {
+                        match self.app.end_episode(&s.id) {
+                            Ok(ended) => {
+                                let _ = tx.send(event(Out::Ended(ended))).await;
+                            }
+                            Err(e) => {
+                                let _ = tx.send(Err(e.to_status())).await;
+                            }
+                        }
+                    }
+                    break;
+                }
+                None => {
+                    let e = ServeError::invalid("kind", "one of start, act, end is required");
+                    let _ = tx.send(Err(e.to_status())).await;
+                    break;
+                }
+            };
+            if session.is_none() {
+                match self.open(&pb::StartEpisodeRequest::default()) {
+                    Ok((s, started)) => {
+                        session = Some(s);
+                        if tx.send(event(started)).await.is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        self.app.metrics.request("Episode.start", e.code());
+                        let _ = tx.send(Err(e.to_status())).await;
+                        break;
+                    }
+                }
+            }
+            let result = self.app.act(step, session.as_ref()).await;
+            let reply = match result {
+                Ok(r) => {
+                    self.app.metrics.request("Episode.act", tonic::Code::Ok);
+                    Out::Act(r)
+                }
+                Err(e) => {
+                    self.app.metrics.request("Episode.act", e.code());
+                    Out::Error(pb::StepError { code: e.code() as i32, message: e.to_string() })
+                }
+            };
+            if tx.send(event(reply)).await.is_err() {
+                break;
+            }
+        }
+        if let Some(s) = session {
+            let _ = self.app.end_episode(&s.id);
+        }
+    }
+}
