@@ -79,17 +79,21 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench);
-criterion_main!(benches, parts_group);
-
+/// The attention path's two halves on their own, for profiling.
 fn parts(c: &mut Criterion) {
     let (w, h) = (224, 224);
     let src = frame(w, h);
     let g = grid();
     let mut masker = AttentionMasker::new();
-    c.bench_function("part_mask_224", |b| b.iter(|| black_box(masker.mask(black_box(&g), w, h))));
-    let m = masker.mask(&g, w, h).unwrap().into_mask_or_ones(w, h);
+    c.bench_function("parts/attention_mask_only_224x224", |b| {
+        b.iter(|| black_box(masker.mask(black_box(&g), w, h)))
+    });
+    let Ok(MaskOutcome::Applied(m)) = masker.mask(&g, w, h) else { return };
     let mut out = src.clone();
-    c.bench_function("part_blend_224", |b| b.iter(|| blend(black_box(&mut out), &m, DEFAULT_BACKGROUND)));
+    c.bench_function("parts/blend_only_224x224", |b| {
+        b.iter(|| blend(black_box(&mut out), &m, DEFAULT_BACKGROUND))
+    });
 }
-criterion_group!(parts_group, parts);
+
+criterion_group!(benches, bench, parts);
+criterion_main!(benches);

@@ -161,6 +161,7 @@ pub struct AttentionMasker {
     row_taps: Vec<Tap>,
     rows: Vec<f32>,
     rows3: Vec<f32>,
+    diffs3: Vec<f32>,
 }
 
 impl AttentionMasker {
@@ -214,8 +215,10 @@ impl AttentionMasker {
         // vertical pass is one vectorised lerp per output row.
         self.rows.resize(grid.rows * w, 0.0);
         self.rows3.resize(grid.rows * w * 3, 0.0);
-        for ((grid_row, row), row3) in
-            cells.chunks_exact(grid.cols).zip(self.rows.chunks_exact_mut(w)).zip(self.rows3.chunks_exact_mut(w * 3))
+        for ((grid_row, row), row3) in cells
+            .chunks_exact(grid.cols)
+            .zip(self.rows.chunks_exact_mut(w))
+            .zip(self.rows3.chunks_exact_mut(w * 3))
         {
             for (v, &(x0, x1, t)) in row.iter_mut().zip(&self.col_taps) {
                 let (a, b) = (grid_row[x0], grid_row[x1]);
@@ -223,6 +226,7 @@ impl AttentionMasker {
             }
             kernels::spread3(row3, row);
         }
+        let n3 = w * 3;
         let mut out = vec![0.0f32; w * h];
         match blend_into {
             None => {
@@ -231,12 +235,23 @@ impl AttentionMasker {
                 }
             }
             Some((frame, bg)) => {
+                // Differences to the next grid row, so the per-channel lerp is one multiply-add.
+                self.diffs3.resize(self.rows3.len(), 0.0);
+                let (rows3, diffs3) = (&self.rows3, &mut self.diffs3);
+                for (g, d) in diffs3.chunks_exact_mut(n3).enumerate() {
+                    let next = (g + 1).min(grid.rows - 1);
+                    kernels::sub_rows(d, &rows3[next * n3..][..n3], &rows3[g * n3..][..n3]);
+                }
                 let bg_row = background_row(w, bg);
                 let pixels = frame.as_bytes_mut().chunks_exact_mut(w * 3);
-                for ((m, px), &(y0, y1, t)) in out.chunks_exact_mut(w).zip(pixels).zip(&self.row_taps) {
+                for ((m, px), &(y0, y1, t)) in
+                    out.chunks_exact_mut(w).zip(pixels).zip(&self.row_taps)
+                {
                     kernels::lerp_row(m, &self.rows[y0 * w..][..w], &self.rows[y1 * w..][..w], t);
-                    let (a, b) = (&self.rows3[y0 * w * 3..][..w * 3], &self.rows3[y1 * w * 3..][..w * 3]);
-                    kernels::blend_channels_lerp(px, a, b, t, &bg_row);
+                    // Taps are either (y, y + 1) or, clamped at the edges, (y, y) with t = 0.
+                    debug_assert!(y1 == y0 + 1 || t == 0.0);
+                    let (a, d) = (&self.rows3[y0 * n3..][..n3], &self.diffs3[y0 * n3..][..n3]);
+                    kernels::blend_channels_lerp(px, a, d, t, &bg_row);
                 }
             }
         }

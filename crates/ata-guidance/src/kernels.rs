@@ -3,13 +3,14 @@
 
 use multiversion::multiversion;
 
-/// Rounds `v` to the nearest integer in `0..=255` (ties to even, like `numpy.rint`) without a
-/// float-to-int conversion, which keeps loops vectorised: adding 2²³ leaves the rounded value in
-/// the low mantissa bits.
+/// Rounds `v` in `[-0.5, 255.5)` to the nearest integer (ties to even, like `numpy.rint`)
+/// without a float-to-int conversion, which keeps loops vectorised: adding 1.5 · 2²³ puts the
+/// sum where f32 spacing is exactly 1, leaving the rounded value in the low mantissa bits. Callers blend with weights in `[0, 1]`, so `v` is a
+/// convex combination of two bytes and always in range.
 #[inline(always)]
 fn round_to_u8(v: f32) -> u8 {
-    const MAGIC: f32 = 8_388_608.0;
-    ((v.clamp(0.0, 255.0) + MAGIC).to_bits() & 0xFF) as u8
+    const MAGIC: f32 = 12_582_912.0;
+    ((v + MAGIC).to_bits() & 0xFF) as u8
 }
 
 /// `out[3i..3i+3] = m[i]`: spreads a mask row over the three channels.
@@ -28,18 +29,18 @@ pub(crate) fn blend_channels(channels: &mut [u8], weights: &[f32], bg: &[f32]) {
     let n = channels.len().min(weights.len()).min(bg.len());
     let (channels, weights, bg) = (&mut channels[..n], &weights[..n], &bg[..n]);
     for i in 0..n {
-        channels[i] = round_to_u8(bg[i] + weights[i] * (f32::from(channels[i]) - bg[i]));
+        channels[i] = round_to_u8(weights[i].mul_add(f32::from(channels[i]) - bg[i], bg[i]));
     }
 }
 
-/// [`blend_channels`] with the weights interpolated on the fly: `m = a + t · (b − a)`.
+/// [`blend_channels`] with the weights interpolated on the fly: `m = a + t · d` (`d = b − a`).
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn blend_channels_lerp(channels: &mut [u8], a: &[f32], b: &[f32], t: f32, bg: &[f32]) {
-    let n = channels.len().min(a.len()).min(b.len()).min(bg.len());
-    let (channels, a, b, bg) = (&mut channels[..n], &a[..n], &b[..n], &bg[..n]);
+pub(crate) fn blend_channels_lerp(channels: &mut [u8], a: &[f32], d: &[f32], t: f32, bg: &[f32]) {
+    let n = channels.len().min(a.len()).min(d.len()).min(bg.len());
+    let (channels, a, d, bg) = (&mut channels[..n], &a[..n], &d[..n], &bg[..n]);
     for i in 0..n {
-        let m = a[i] + t * (b[i] - a[i]);
-        channels[i] = round_to_u8(bg[i] + m * (f32::from(channels[i]) - bg[i]));
+        let m = t.mul_add(d[i], a[i]);
+        channels[i] = round_to_u8(m.mul_add(f32::from(channels[i]) - bg[i], bg[i]));
     }
 }
 
@@ -50,6 +51,14 @@ pub(crate) fn lerp_row(out: &mut [f32], a: &[f32], b: &[f32], t: f32) {
     let (out, a, b) = (&mut out[..n], &a[..n], &b[..n]);
     for i in 0..n {
         out[i] = a[i] + t * (b[i] - a[i]);
+    }
+}
+
+/// `out = a − b`.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn sub_rows(out: &mut [f32], a: &[f32], b: &[f32]) {
+    for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+        *o = x - y;
     }
 }
 
@@ -107,7 +116,7 @@ mod tests {
         assert_eq!(round_to_u8(0.5), 0);
         assert_eq!(round_to_u8(1.5), 2);
         assert_eq!(round_to_u8(254.6), 255);
-        assert_eq!(round_to_u8(300.0), 255);
-        assert_eq!(round_to_u8(-3.0), 0);
+        assert_eq!(round_to_u8(255.4), 255);
+        assert_eq!(round_to_u8(-0.4), 0);
     }
 }

@@ -1,0 +1,1 @@
+//! Embedded ONNX Runtime policy backend.
