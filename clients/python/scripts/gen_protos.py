@@ -137,8 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=OUT_DIR)
     args = parser.parse_args(argv)
     try:
-        import grpc_tools  # noqa: F401
         from importlib.metadata import version
+
+        import grpc_tools  # noqa: F401
 
         have = version("grpcio-tools")
         if have != GRPCIO_TOOLS_VERSION:

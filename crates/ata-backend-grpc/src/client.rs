@@ -6,14 +6,18 @@ use ata_backend_core::{
     PredictRequest,
 };
 use ata_proto::v1 as pb;
+use hyper_util::client::legacy::connect::HttpConnector;
+use hyper_util::rt::{TokioExecutor, TokioTimer};
 use pb::policy_backend_client::PolicyBackendClient;
-use tonic::transport::{Channel, Endpoint};
+
+/// The HTTP/2 transport under the generated client.
+type Transport = hyper_util::client::legacy::Client<HttpConnector, tonic::body::Body>;
 
 use crate::convert::{
     actions_from_proto, attention_from_proto, context_to_proto, info_from_proto,
     observation_to_proto,
 };
-use crate::{DEFAULT_MAX_MESSAGE_BYTES, HTTP2_WINDOW, status_to_error};
+use crate::{DEFAULT_MAX_MESSAGE_BYTES, HTTP2_MAX_FRAME, HTTP2_WINDOW, status_to_error};
 
 /// Deadlines and retry policy of a [`GrpcBackend`].
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -58,7 +62,7 @@ impl GrpcBackendOptions {
 /// after the server goes away; calls fail fast with UNAVAILABLE while it is down.
 #[derive(Clone)]
 pub struct GrpcBackend {
-    client: PolicyBackendClient<Channel>,
+    client: PolicyBackendClient<Transport>,
     options: GrpcBackendOptions,
     target: String,
 }
@@ -74,15 +78,27 @@ impl GrpcBackend {
     pub fn connect_lazy(target: &str, options: GrpcBackendOptions) -> Result<Self, BackendError> {
         let uri =
             if target.contains("://") { target.to_string() } else { format!("http://{target}") };
-        let endpoint = Endpoint::from_shared(uri.clone())
-            .map_err(|e| BackendError::Internal(format!("backend address {target:?}: {e}")))?
-            .connect_timeout(options.connect_timeout)
-            .tcp_nodelay(true)
-            .initial_stream_window_size(HTTP2_WINDOW)
-            .initial_connection_window_size(HTTP2_WINDOW * 2)
+        let origin: tonic::transport::Uri = uri
+            .parse()
+            .map_err(|e| BackendError::Internal(format!("backend address {target:?}: {e}")))?;
+        // hyper's pooled HTTP/2 client directly (no tower buffer task between the caller and
+        // the connection): reconnects on the next call after a connection is lost.
+        let mut connector = HttpConnector::new();
+        connector.set_nodelay(true);
+        connector.set_connect_timeout(Some(options.connect_timeout));
+        connector.set_send_buffer_size(Some(crate::net::SOCKET_BUFFER as usize));
+        connector.set_recv_buffer_size(Some(crate::net::SOCKET_BUFFER as usize));
+        let transport = hyper_util::client::legacy::Client::builder(TokioExecutor::new())
+            .timer(TokioTimer::new())
+            .pool_timer(TokioTimer::new())
+            .http2_only(true)
+            .http2_initial_stream_window_size(HTTP2_WINDOW)
+            .http2_initial_connection_window_size(HTTP2_WINDOW * 2)
+            .http2_max_frame_size(HTTP2_MAX_FRAME)
             .http2_keep_alive_interval(Duration::from_secs(30))
-            .keep_alive_while_idle(true);
-        let client = PolicyBackendClient::new(endpoint.connect_lazy())
+            .http2_keep_alive_while_idle(true)
+            .build(connector);
+        let client = PolicyBackendClient::with_origin(transport, origin)
             .max_decoding_message_size(options.max_message_bytes)
             .max_encoding_message_size(options.max_message_bytes);
         Ok(Self { client, options, target: uri })
@@ -101,7 +117,7 @@ impl GrpcBackend {
     ) -> Result<Resp, BackendError>
     where
         Req: Clone,
-        F: Fn(PolicyBackendClient<Channel>, tonic::Request<Req>) -> Fut,
+        F: Fn(PolicyBackendClient<Transport>, tonic::Request<Req>) -> Fut,
         Fut: Future<Output = Result<tonic::Response<Resp>, tonic::Status>>,
     {
         let timeout = self.options.timeout;

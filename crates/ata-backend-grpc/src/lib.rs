@@ -1,14 +1,16 @@
 //! Remote policy backend over gRPC, the `PolicyBackend` server adapter, and proto conversions.
 //!
 //! - [`GrpcBackend`]: a [`Backend`](ata_backend_core::Backend) that calls a remote
-//!   `ata.v1.PolicyBackend` with per-call deadlines, automatic reconnection (tonic's lazy
-//!   channel) and bounded retries with exponential backoff on UNAVAILABLE.
+//!   `ata.v1.PolicyBackend` with per-call deadlines, automatic reconnection (hyper's pooled
+//!   HTTP/2 client opens a new connection on the next call after one is lost) and bounded
+//!   retries with exponential backoff on UNAVAILABLE.
 //! - [`BackendService`] / [`serve_backend`]: serves any `Backend` as `ata.v1.PolicyBackend`
 //!   (how the mock runs as a standalone process).
 //! - [`convert`]: wire ↔ domain conversions and input validation shared with the middleware.
 
 mod client;
 pub mod convert;
+pub mod net;
 mod server;
 mod status;
 
@@ -21,8 +23,29 @@ pub use status::{error_to_status, status_to_error};
 /// never waits for a WINDOW_UPDATE round trip.
 pub const HTTP2_WINDOW: u32 = 8 << 20;
 
+/// Largest HTTP/2 frame either end accepts (1 MiB): a frame arrives in one DATA frame
+/// instead of ten 16 KiB ones, so the receiving task wakes once per message.
+pub const HTTP2_MAX_FRAME: u32 = 1 << 20;
+
 /// Default largest gRPC message, bytes (64 MiB).
 pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 64 << 20;
+
+/// Accepted connections from `listener` with TCP_NODELAY set (a custom incoming stream does
+/// not get the builder's `tcp_nodelay`; without it 150 KB replies stall on Nagle's algorithm).
+pub fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpIncoming {
+    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
+}
+
+/// A lazily connecting channel to `endpoint` through [`net::Connector`] (large socket
+/// buffers, TCP_NODELAY) with the HTTP/2 settings of [`server_builder`]. Needs a tokio runtime.
+pub fn channel(endpoint: tonic::transport::Endpoint) -> tonic::transport::Channel {
+    endpoint
+        .tcp_nodelay(true)
+        .initial_stream_window_size(HTTP2_WINDOW)
+        .initial_connection_window_size(HTTP2_WINDOW * 2)
+        .max_frame_size(HTTP2_MAX_FRAME)
+        .connect_with_connector_lazy(net::Connector)
+}
 
 /// A tonic server builder tuned for loopback/LAN frames: TCP_NODELAY, large HTTP/2 windows,
 /// keep-alive pings.
@@ -31,5 +54,6 @@ pub fn server_builder() -> tonic::transport::Server {
         .tcp_nodelay(true)
         .initial_stream_window_size(HTTP2_WINDOW)
         .initial_connection_window_size(HTTP2_WINDOW * 2)
+        .max_frame_size(HTTP2_MAX_FRAME)
         .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
 }

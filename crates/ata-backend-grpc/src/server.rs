@@ -102,7 +102,7 @@ pub async fn serve_backend(
     limits: DecodeLimits,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), tonic::transport::Error> {
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let incoming = crate::incoming(listener);
     server_builder()
         .add_service(policy_backend_server(backend, limits))
         .serve_with_incoming_shutdown(incoming, shutdown)

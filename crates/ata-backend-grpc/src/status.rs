@@ -24,7 +24,7 @@ pub fn status_to_error(status: &Status) -> BackendError {
 
 fn is_transport(msg: &str) -> bool {
     let m = msg.to_ascii_lowercase();
-    ["transport", "connection", "broken pipe", "h2 protocol", "stream closed"]
+    ["transport", "connect", "client error", "broken pipe", "h2 protocol", "stream closed"]
         .iter()
         .any(|k| m.contains(k))
 }

@@ -30,6 +30,7 @@ import json
 import math
 import os
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +48,7 @@ HEADS = 4
 TOKENS = 64
 HORIZON = 4
 ACTION_DIM = 7
-STATE_LAYOUT = "eef_pos,eef_axis_angle,gripper"
+STATE_LAYOUT = "eef_pos,eef_axis_angle,gripper:2"
 STATE_DIM = 8
 IMAGE_MEAN = (0.5, 0.5, 0.5)
 IMAGE_STD = (0.25, 0.25, 0.25)
@@ -117,8 +118,6 @@ class TinyVla(nn.Module):
         self.blocks = nn.ModuleList([Block(D_MODEL, HEADS) for _ in range(layers)])
         self.norm = nn.LayerNorm(D_MODEL)
         self.head = nn.Linear(D_MODEL, HORIZON * ACTION_DIM)
-        mask = torch.triu(torch.full((self.seq_len, self.seq_len), NEG), diagonal=1)
-        self.register_buffer("causal", mask, persistent=False)
 
     def token_offsets(self) -> dict[str, int]:
         offsets, at = {}, 1
@@ -144,7 +143,10 @@ class TinyVla(nn.Module):
         key_bias = torch.cat(
             [torch.zeros(b, n_img, dtype=x.dtype), pad, torch.zeros(b, 2, dtype=x.dtype)], dim=1
         )
-        bias = self.causal.unsqueeze(0).unsqueeze(0) + key_bias[:, None, None, :]
+        # Computed in the graph from the sequence length (not stored: keeps the file small).
+        idx = torch.arange(x.shape[1])
+        causal = (idx[None, :] > idx[:, None]).to(x.dtype) * NEG
+        bias = causal[None, None] + key_bias[:, None, None, :]
         rows = []
         for block in self.blocks:
             x, row = block(x, bias)
@@ -222,23 +224,24 @@ def export(model: TinyVla, path: Path, meta: dict[str, str], dynamic_batch: bool
     inputs = [f"image_{c}" for c, _, _ in cams] + ["instruction", "state"]
     outputs = ["actions", "attention"] if model.attention else ["actions"]
     axes = {n: {0: "batch"} for n in inputs + outputs} if dynamic_batch else None
-    torch.onnx.export(
-        model,
-        args,
-        str(path),
-        input_names=inputs,
-        output_names=outputs,
-        dynamic_axes=axes,
-        opset_version=OPSET,
-        dynamo=False,
-        do_constant_folding=True,
-    )
+    with warnings.catch_warnings():
+        # The legacy TorchScript exporter needs no onnxscript and gives plain opset-17 ops.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            model,
+            args,
+            str(path),
+            input_names=inputs,
+            output_names=outputs,
+            dynamic_axes=axes,
+            opset_version=OPSET,
+            dynamo=False,
+            do_constant_folding=False,
+        )
     proto = onnx.load(str(path))
     proto.producer_name = "ata make_test_model.py"
     proto.producer_version = "1"
-    del proto.metadata_props[:]
-    for k, v in sorted(meta.items()):
-        proto.metadata_props.append(onnx.StringStringEntry(key=k, value=v))
+    helper.set_model_props(proto, dict(sorted(meta.items())))
     onnx.checker.check_model(proto)
     onnx.save(proto, str(path))
 
@@ -311,6 +314,8 @@ def reference(model: TinyVla, path: Path, out: Path, tag: str, rng: np.random.Ge
             np.save(out / fname, img)
             entry["images"][cam] = fname
         for n, v in feeds.items():
+            if n.startswith("image_") and (i > 0 or v.size > 3 * 32 * 32):
+                continue  # the small cameras' case-0 feeds suffice to check preprocessing
             fname = f"{tag}_case{i}_{n}_feed.npy"
             np.save(out / fname, v)
             entry["feeds"][n] = fname
@@ -351,8 +356,7 @@ def tiny_graph(path: Path, image_name: str, shape: list[int], meta: dict[str, st
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
     proto.ir_version = 8
     proto.producer_name = "ata make_test_model.py"
-    for k, v in sorted(meta.items()):
-        proto.metadata_props.append(onnx.StringStringEntry(key=k, value=v))
+    helper.set_model_props(proto, dict(sorted(meta.items())))
     onnx.checker.check_model(proto)
     onnx.save(proto, str(path))
 
@@ -378,6 +382,16 @@ def bad_models(out: Path) -> None:
     tiny_graph(out / "bad_metadata.onnx", "image_front", [1, 3, 16, 16], broken)
 
 
+def build_models() -> tuple[TinyVla, TinyVla]:
+    """The two torch models, with weights drawn from ``SEED`` (same weights on every call)."""
+    torch.manual_seed(SEED)
+    torch.use_deterministic_algorithms(True)
+    torch.set_num_threads(1)
+    main_model = TinyVla([("agentview", 64, 64), ("wrist", 32, 32)], layers=3, attention=True)
+    small = TinyVla([("front", 32, 32)], layers=1, attention=False)
+    return main_model.eval(), small.eval()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder")
@@ -385,17 +399,13 @@ def main() -> None:
     out: Path = args.out
     ref_dir = out / "reference"
     ref_dir.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(SEED)
-    torch.use_deterministic_algorithms(True)
-    torch.set_num_threads(1)
     rng = np.random.default_rng(SEED)
+    main_model, small = build_models()
 
-    main_model = TinyVla([("agentview", 64, 64), ("wrist", 32, 32)], layers=3, attention=True).eval()
     path = out / "tiny_vla.onnx"
     export(main_model, path, metadata(main_model, "ata-tiny-vla", 3), dynamic_batch=True)
     index = {"tiny_vla": reference(main_model, path, ref_dir, "tiny_vla", rng)}
 
-    small = TinyVla([("front", 32, 32)], layers=1, attention=False).eval()
     path = out / "tiny_vla_noattn.onnx"
     export(small, path, metadata(small, "ata-tiny-vla-noattn", 1), dynamic_batch=False)
     index["tiny_vla_noattn"] = reference(small, path, ref_dir, "tiny_vla_noattn", rng)

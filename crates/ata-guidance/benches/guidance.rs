@@ -7,8 +7,8 @@ use std::hint::black_box;
 
 use ata_guidance::{
     ActionCone, AttentionGrid, AttentionMasker, CameraPose, DEFAULT_BACKGROUND, EefPose,
-    ImageTransform, Intrinsics, MaskOutcome, Orientation, PinholeCamera, RgbFrame, action_mask,
-    blend,
+    ImageTransform, Intrinsics, MaskOutcome, Orientation, PinholeCamera, RgbFrame, action_guide,
+    action_mask, blend,
 };
 use criterion::{Criterion, criterion_group, criterion_main};
 
@@ -67,12 +67,9 @@ fn bench(c: &mut Criterion) {
         group.bench_function(format!("action_{w}x{h}"), |b| {
             b.iter(|| {
                 let mut out = src.clone();
-                if let Ok(MaskOutcome::Applied(m)) =
-                    action_mask(black_box(&pose), &cone, &camera, w, h)
-                {
-                    let _ = blend(&mut out, &m, DEFAULT_BACKGROUND);
-                }
-                black_box(out)
+                let outcome =
+                    action_guide(black_box(&pose), &cone, &camera, &mut out, DEFAULT_BACKGROUND);
+                black_box((out, outcome))
             })
         });
     }

@@ -1,9 +1,12 @@
 use nalgebra::Vector3;
 
+use crate::blend::RowBlender;
 use crate::error::require_finite;
 use crate::frame::check_size;
 use crate::kernels;
-use crate::{EefPose, GuidanceError, Mask, MaskOutcome, NotApplicable, PinholeCamera};
+use crate::{
+    EefPose, GuidanceError, GuideOutcome, Mask, MaskOutcome, NotApplicable, PinholeCamera, RgbFrame,
+};
 
 /// Projected directions shorter than this many pixels are degenerate.
 const MIN_DIRECTION_PX: f64 = 1e-6;
@@ -127,21 +130,75 @@ pub fn action_mask(
     Ok(MaskOutcome::Applied(cone_mask(&projection, cone.alpha_deg, width, height)))
 }
 
+/// Action guidance in one pass, the fast path: blends `frame` row by row as the cone is
+/// rasterised, without materialising the f32 mask. Same result as [`action_mask`] followed by
+/// [`crate::blend`].
+pub fn action_guide(
+    pose: &EefPose,
+    cone: &ActionCone,
+    camera: &PinholeCamera,
+    frame: &mut RgbFrame,
+    bg: [u8; 3],
+) -> Result<GuideOutcome, GuidanceError> {
+    let (width, height) = (frame.width(), frame.height());
+    let projection = match project_cone(pose, cone, camera, width, height)? {
+        Ok(p) => p,
+        Err(reason) => return Ok(GuideOutcome::NotApplicable(reason)),
+    };
+    let raster = ConeRaster::new(&projection, cone.alpha_deg, width);
+    let mut mask_row = vec![0.0f32; width as usize];
+    let mut blender = RowBlender::new(width as usize, bg);
+    for (r, px) in frame.as_bytes_mut().chunks_exact_mut(width as usize * 3).enumerate() {
+        raster.fill_row(r, &mut mask_row);
+        blender.blend_row(px, &mask_row);
+    }
+    Ok(GuideOutcome::Applied)
+}
+
 /// Rasterises the soft cone. Offsets from the base are computed in f64, the per-pixel work in
 /// f32 so it vectorises.
+struct ConeRaster {
+    dxs: Vec<f32>,
+    base_row: f64,
+    direction: (f32, f32),
+    half_cos: f32,
+    inv_span: f32,
+}
+
+impl ConeRaster {
+    fn new(p: &ConeProjection, alpha_deg: f64, width: u32) -> Self {
+        let half_cos = (alpha_deg.to_radians() / 2.0).cos();
+        let dn = p.direction.0.hypot(p.direction.1);
+        Self {
+            dxs: (0..width).map(|c| (f64::from(c) - p.base.0) as f32).collect(),
+            base_row: p.base.1,
+            direction: ((p.direction.0 / dn) as f32, (p.direction.1 / dn) as f32),
+            half_cos: half_cos as f32,
+            // α = 360° makes 1 − cos(α/2) = 2; α → 0 is excluded by ActionCone::new.
+            inv_span: (1.0 / (1.0 - half_cos)) as f32,
+        }
+    }
+
+    fn fill_row(&self, row: usize, out: &mut [f32]) {
+        let dy = (row as f64 - self.base_row) as f32;
+        kernels::cone_row(
+            out,
+            &self.dxs,
+            dy,
+            self.direction,
+            self.half_cos,
+            self.inv_span,
+            BASE_RADIUS_SQ,
+        );
+    }
+}
+
 fn cone_mask(p: &ConeProjection, alpha_deg: f64, width: u32, height: u32) -> Mask {
-    let (w, h) = (width as usize, height as usize);
-    let half_cos = (alpha_deg.to_radians() / 2.0).cos();
-    // α = 360° makes 1 − cos(α/2) = 2; α → 0 is excluded by ActionCone::new.
-    let inv_span = (1.0 / (1.0 - half_cos)) as f32;
-    let half_cos = half_cos as f32;
-    let dn = p.direction.0.hypot(p.direction.1);
-    let (du, dv) = ((p.direction.0 / dn) as f32, (p.direction.1 / dn) as f32);
-    let dxs: Vec<f32> = (0..w).map(|c| (c as f64 - p.base.0) as f32).collect();
-    let mut values = vec![0.0f32; w * h];
+    let raster = ConeRaster::new(p, alpha_deg, width);
+    let w = width as usize;
+    let mut values = vec![0.0f32; w * height as usize];
     for (r, row) in values.chunks_exact_mut(w).enumerate() {
-        let dy = (r as f64 - p.base.1) as f32;
-        kernels::cone_row(row, &dxs, dy, (du, dv), half_cos, inv_span, BASE_RADIUS_SQ);
+        raster.fill_row(r, row);
     }
     Mask::from_trusted(width, height, values)
 }
@@ -190,6 +247,22 @@ mod tests {
         assert_eq!(m.at(24, 32), 1.0, "base pixel");
         assert!((m.at(24, 60) - 1.0).abs() < 1e-6, "straight ahead");
         assert_eq!(m.at(24, 5), 0.0, "behind");
+    }
+
+    #[test]
+    fn fused_guide_equals_mask_then_blend() {
+        let cam = overhead(ImageTransform::Rot180);
+        let cone = ActionCone::along_z(0.1).unwrap();
+        let data: Vec<u8> = (0..64 * 48 * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let mut fused = RgbFrame::new(64, 48, data.clone()).unwrap();
+        assert_eq!(
+            action_guide(&pointing_plus_x(), &cone, &cam, &mut fused, [128; 3]).unwrap(),
+            GuideOutcome::Applied
+        );
+        let mut separate = RgbFrame::new(64, 48, data).unwrap();
+        let mask = action_mask(&pointing_plus_x(), &cone, &cam, 64, 48).unwrap();
+        crate::blend(&mut separate, mask.mask().unwrap(), [128; 3]).unwrap();
+        assert_eq!(fused, separate);
     }
 
     #[test]

@@ -1,9 +1,9 @@
 use ndarray::ArrayViewD;
 
-use crate::blend::background_row;
+use crate::blend::RowBlender;
 use crate::frame::check_size;
 use crate::kernels;
-use crate::{GuidanceError, Mask, MaskOutcome, NotApplicable, RgbFrame};
+use crate::{GuidanceError, GuideOutcome, Mask, MaskOutcome, NotApplicable, RgbFrame};
 
 /// Below this population standard deviation a grid counts as constant.
 const MIN_STD: f64 = 1e-12;
@@ -160,8 +160,6 @@ pub struct AttentionMasker {
     col_taps: Vec<Tap>,
     row_taps: Vec<Tap>,
     rows: Vec<f32>,
-    rows3: Vec<f32>,
-    diffs3: Vec<f32>,
 }
 
 impl AttentionMasker {
@@ -177,85 +175,62 @@ impl AttentionMasker {
         width: u32,
         height: u32,
     ) -> Result<MaskOutcome, GuidanceError> {
-        self.run(grid, width, height, None)
-    }
-
-    /// Attention guidance in one pass: builds the mask and blends `frame` with it row by row
-    /// (the per-channel weights are interpolated inside the blend loop). Returns the mask;
-    /// when guidance does not apply the frame is left untouched.
-    pub fn guide(
-        &mut self,
-        grid: &AttentionGrid,
-        frame: &mut RgbFrame,
-        bg: [u8; 3],
-    ) -> Result<MaskOutcome, GuidanceError> {
-        self.run(grid, frame.width(), frame.height(), Some((frame, bg)))
-    }
-
-    fn run(
-        &mut self,
-        grid: &AttentionGrid,
-        width: u32,
-        height: u32,
-        blend_into: Option<(&mut RgbFrame, [u8; 3])>,
-    ) -> Result<MaskOutcome, GuidanceError> {
         check_size(width, height)?;
         let cells = match grid.normalized() {
             Ok(cells) => cells,
             Err(reason) => return Ok(MaskOutcome::NotApplicable(reason)),
         };
-        let (w, h) = (width as usize, height as usize);
+        self.horizontal_pass(grid, &cells, width, height);
+        let w = width as usize;
+        let mut out = vec![0.0f32; w * height as usize];
+        for (m, &(y0, y1, t)) in out.chunks_exact_mut(w).zip(&self.row_taps) {
+            kernels::lerp_row(m, &self.rows[y0 * w..][..w], &self.rows[y1 * w..][..w], t);
+        }
+        Ok(MaskOutcome::Applied(Mask::from_trusted(width, height, out)))
+    }
+
+    /// Attention guidance in one pass, the fast path: blends `frame` row by row as the mask is
+    /// interpolated, without materialising the whole f32 mask. Same result as [`Self::mask`]
+    /// followed by [`crate::blend`].
+    pub fn guide(
+        &mut self,
+        grid: &AttentionGrid,
+        frame: &mut RgbFrame,
+        bg: [u8; 3],
+    ) -> Result<GuideOutcome, GuidanceError> {
+        let (width, height) = (frame.width(), frame.height());
+        let cells = match grid.normalized() {
+            Ok(cells) => cells,
+            Err(reason) => return Ok(GuideOutcome::NotApplicable(reason)),
+        };
+        self.horizontal_pass(grid, &cells, width, height);
+        let w = width as usize;
+        let mut blender = RowBlender::new(w, bg);
+        let pixel_rows = frame.as_bytes_mut().chunks_exact_mut(w * 3);
+        for (px, &(y0, y1, t)) in pixel_rows.zip(&self.row_taps) {
+            let (a, b) = (&self.rows[y0 * w..][..w], &self.rows[y1 * w..][..w]);
+            kernels::lerp_row_q15(blender.weights_mut(), a, b, t);
+            blender.blend_row_q15(px);
+        }
+        Ok(GuideOutcome::Applied)
+    }
+
+    /// Interpolates the normalised grid along rows into `self.rows` (`grid.rows x width`).
+    fn horizontal_pass(&mut self, grid: &AttentionGrid, cells: &[f32], width: u32, height: u32) {
+        let w = width as usize;
         let key = (grid.rows, grid.cols, width, height);
         if self.key != key {
             self.col_taps = bilinear_taps(grid.cols, w);
-            self.row_taps = bilinear_taps(grid.rows, h);
+            self.row_taps = bilinear_taps(grid.rows, height as usize);
             self.key = key;
         }
-        // Horizontal pass on the (few) grid rows, once per pixel and once per channel; then the
-        // vertical pass is one vectorised lerp per output row.
         self.rows.resize(grid.rows * w, 0.0);
-        self.rows3.resize(grid.rows * w * 3, 0.0);
-        for ((grid_row, row), row3) in cells
-            .chunks_exact(grid.cols)
-            .zip(self.rows.chunks_exact_mut(w))
-            .zip(self.rows3.chunks_exact_mut(w * 3))
-        {
+        for (grid_row, row) in cells.chunks_exact(grid.cols).zip(self.rows.chunks_exact_mut(w)) {
             for (v, &(x0, x1, t)) in row.iter_mut().zip(&self.col_taps) {
                 let (a, b) = (grid_row[x0], grid_row[x1]);
                 *v = a + t * (b - a);
             }
-            kernels::spread3(row3, row);
         }
-        let n3 = w * 3;
-        let mut out = vec![0.0f32; w * h];
-        match blend_into {
-            None => {
-                for (m, &(y0, y1, t)) in out.chunks_exact_mut(w).zip(&self.row_taps) {
-                    kernels::lerp_row(m, &self.rows[y0 * w..][..w], &self.rows[y1 * w..][..w], t);
-                }
-            }
-            Some((frame, bg)) => {
-                // Differences to the next grid row, so the per-channel lerp is one multiply-add.
-                self.diffs3.resize(self.rows3.len(), 0.0);
-                let (rows3, diffs3) = (&self.rows3, &mut self.diffs3);
-                for (g, d) in diffs3.chunks_exact_mut(n3).enumerate() {
-                    let next = (g + 1).min(grid.rows - 1);
-                    kernels::sub_rows(d, &rows3[next * n3..][..n3], &rows3[g * n3..][..n3]);
-                }
-                let bg_row = background_row(w, bg);
-                let pixels = frame.as_bytes_mut().chunks_exact_mut(w * 3);
-                for ((m, px), &(y0, y1, t)) in
-                    out.chunks_exact_mut(w).zip(pixels).zip(&self.row_taps)
-                {
-                    kernels::lerp_row(m, &self.rows[y0 * w..][..w], &self.rows[y1 * w..][..w], t);
-                    // Taps are either (y, y + 1) or, clamped at the edges, (y, y) with t = 0.
-                    debug_assert!(y1 == y0 + 1 || t == 0.0);
-                    let (a, d) = (&self.rows3[y0 * n3..][..n3], &self.diffs3[y0 * n3..][..n3]);
-                    kernels::blend_channels_lerp(px, a, d, t, &bg_row);
-                }
-            }
-        }
-        Ok(MaskOutcome::Applied(Mask::from_trusted(width, height, out)))
     }
 }
 
@@ -326,6 +301,24 @@ mod tests {
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0f32, f32::max);
             assert!(worst < 1e-5, "{rows}x{cols} -> {w}x{h}: max diff {worst}");
+        }
+    }
+
+    #[test]
+    fn fused_guide_equals_mask_then_blend() {
+        for (rows, cols, w, h) in [(16, 16, 224, 224), (8, 8, 64, 48), (7, 9, 37, 23)] {
+            let g = grid(rows, cols, 11);
+            let data: Vec<u8> = (0..w * h * 3).map(|i| (i * 13 % 256) as u8).collect();
+            let mut fused = RgbFrame::new(w, h, data.clone()).unwrap();
+            let mut masker = AttentionMasker::new();
+            assert_eq!(
+                masker.guide(&g, &mut fused, [128, 100, 90]).unwrap(),
+                GuideOutcome::Applied
+            );
+            let mut separate = RgbFrame::new(w, h, data).unwrap();
+            let mask = masker.mask(&g, w, h).unwrap();
+            crate::blend(&mut separate, mask.mask().unwrap(), [128, 100, 90]).unwrap();
+            assert_eq!(fused, separate, "{rows}x{cols} -> {w}x{h}");
         }
     }
 

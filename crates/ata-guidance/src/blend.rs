@@ -3,16 +3,15 @@ use crate::{GuidanceError, Mask, RgbFrame, kernels};
 /// The paper's neutral gray background.
 pub const DEFAULT_BACKGROUND: [u8; 3] = [128, 128, 128];
 
-/// In place: `o' = o · M + (1 − M) · bg` per channel, rounded to nearest (ties to even) and
-/// clamped to 0..=255.
+/// In place: `o' = o · M + (1 − M) · bg` per channel, rounded to nearest and clamped to
+/// 0..=255. The arithmetic is 16-bit fixed point with the mask in Q15: the result is the exactly
+/// rounded value except within 0.03 of a tie, and never more than 1 away.
 pub fn blend(frame: &mut RgbFrame, mask: &Mask, bg: [u8; 3]) -> Result<(), GuidanceError> {
     check_same_size(frame, mask)?;
-    let width = frame.width() as usize;
-    let bg_row = background_row(width, bg);
-    let mut weights = vec![0.0f32; width * 3];
-    for (px, m) in frame.as_bytes_mut().chunks_exact_mut(width * 3).zip(mask.rows()) {
-        kernels::spread3(&mut weights, m);
-        kernels::blend_channels(px, &weights, &bg_row);
+    let mut rows = RowBlender::new(frame.width() as usize, bg);
+    let row_bytes = frame.width() as usize * 3;
+    for (px, m) in frame.as_bytes_mut().chunks_exact_mut(row_bytes).zip(mask.rows()) {
+        rows.blend_row(px, m);
     }
     Ok(())
 }
@@ -32,9 +31,43 @@ pub fn blend_into(
     Ok(())
 }
 
+/// Scratch for blending one row at a time from f32 mask rows.
+pub(crate) struct RowBlender {
+    bg: Vec<i16>,
+    weights: Vec<u16>,
+    weights3: Vec<u16>,
+}
+
+impl RowBlender {
+    pub(crate) fn new(width: usize, bg: [u8; 3]) -> Self {
+        Self {
+            bg: background_row(width, bg),
+            weights: vec![0; width],
+            weights3: vec![0; width * 3],
+        }
+    }
+
+    /// Blends one row of interleaved pixels with its mask row.
+    pub(crate) fn blend_row(&mut self, pixels: &mut [u8], mask: &[f32]) {
+        kernels::to_q15(&mut self.weights, mask);
+        self.blend_row_q15(pixels);
+    }
+
+    /// Per-pixel Q15 weights of the next row, to fill before [`Self::blend_row_q15`].
+    pub(crate) fn weights_mut(&mut self) -> &mut [u16] {
+        &mut self.weights
+    }
+
+    /// Blends one row with the weights in [`Self::weights_mut`].
+    pub(crate) fn blend_row_q15(&mut self, pixels: &mut [u8]) {
+        kernels::spread3(&mut self.weights3, &self.weights);
+        kernels::blend_channels(pixels, &self.weights3, &self.bg);
+    }
+}
+
 /// The background colour repeated over one row of interleaved channels.
-pub(crate) fn background_row(width: usize, bg: [u8; 3]) -> Vec<f32> {
-    (0..width * 3).map(|i| f32::from(bg[i % 3])).collect()
+pub(crate) fn background_row(width: usize, bg: [u8; 3]) -> Vec<i16> {
+    (0..width * 3).map(|i| i16::from(bg[i % 3])).collect()
 }
 
 fn check_same_size(frame: &RgbFrame, mask: &Mask) -> Result<(), GuidanceError> {
@@ -72,7 +105,7 @@ mod tests {
             let mut f = RgbFrame::new(1, 1, vec![o; 3]).unwrap();
             blend(&mut f, &Mask::new(1, 1, vec![m]).unwrap(), [bg; 3]).unwrap();
             let exact = f64::from(o) * f64::from(m) + (1.0 - f64::from(m)) * f64::from(bg);
-            prop_assert!((f64::from(f.as_bytes()[0]) - exact).abs() <= 0.5 + 1e-3);
+            prop_assert!((f64::from(f.as_bytes()[0]) - exact).abs() <= 0.5 + 0.03);
         }
     }
 

@@ -182,6 +182,15 @@ impl MaskOutcome {
     }
 }
 
+/// What a fused guidance call did to the frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum GuideOutcome {
+    /// The frame was blended with the mask.
+    Applied,
+    /// Guidance does not apply; the frame is unchanged.
+    NotApplicable(NotApplicable),
+}
+
 pub(crate) fn check_size(width: u32, height: u32) -> Result<(), GuidanceError> {
     if width == 0 || height == 0 {
         return Err(GuidanceError::new(

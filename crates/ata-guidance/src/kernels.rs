@@ -3,44 +3,68 @@
 
 use multiversion::multiversion;
 
-/// Rounds `v` in `[-0.5, 255.5)` to the nearest integer (ties to even, like `numpy.rint`)
-/// without a float-to-int conversion, which keeps loops vectorised: adding 1.5 · 2²³ puts the
-/// sum where f32 spacing is exactly 1, leaving the rounded value in the low mantissa bits. Callers blend with weights in `[0, 1]`, so `v` is a
-/// convex combination of two bytes and always in range.
+// Blending runs in 16-bit fixed point, 32 lanes per AVX-512 register: weights are Q15
+// (`m · 32767`), and `bg + m · (o − bg)` is formed as `bg + (((o − bg) << 7) · w) >> 16`, which
+// leaves the result in units of 1/64 before the final rounding. The deviation from exact
+// float blending stays below 0.03 of a level, so results are the exactly rounded value except
+// within 0.03 of a tie, and never more than 1 away.
+
+/// Largest Q15 weight (`m = 1`).
+const Q15_ONE: f32 = 32767.0;
+
+/// Q15 weight (`0..=32767`) of `m` in `[0, 1]`, rounded to nearest without a float-to-int conversion (which
+/// would keep the loop scalar): adding 1.5 · 2²³ puts the sum where f32 spacing is exactly 1, so
+/// the rounded value sits in the low mantissa bits.
 #[inline(always)]
-fn round_to_u8(v: f32) -> u8 {
+fn q15(m: f32) -> u16 {
     const MAGIC: f32 = 12_582_912.0;
-    ((v + MAGIC).to_bits() & 0xFF) as u8
+    ((m * Q15_ONE + MAGIC).to_bits() & 0xFFFF) as u16
 }
 
-/// `out[3i..3i+3] = m[i]`: spreads a mask row over the three channels.
+/// `bg + w · (o − bg)` for one channel, `w` in Q15.
+#[inline(always)]
+fn blend_q15_channel(o: u8, w: u16, bg: i16) -> u8 {
+    let x = (i16::from(o) - bg) << 7;
+    let y = ((i32::from(x) * i32::from(w as i16)) >> 16) as i16;
+    (bg + ((y + 32) >> 6)) as u8
+}
+
+/// Q15 weights of a mask row.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn spread3(out: &mut [f32], mask: &[f32]) {
-    for (o, &m) in out.chunks_exact_mut(3).zip(mask) {
-        o[0] = m;
-        o[1] = m;
-        o[2] = m;
+pub(crate) fn to_q15(out: &mut [u16], mask: &[f32]) {
+    for (o, &m) in out.iter_mut().zip(mask) {
+        *o = q15(m);
     }
 }
 
-/// `o' = bg + m · (o − bg)` per channel, with the weight `m` already spread per channel.
+/// `out[3i..3i+3] = w[i]`: spreads per-pixel weights over the three channels.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn blend_channels(channels: &mut [u8], weights: &[f32], bg: &[f32]) {
+pub(crate) fn spread3(out: &mut [u16], weights: &[u16]) {
+    for (o, &w) in out.chunks_exact_mut(3).zip(weights) {
+        o[0] = w;
+        o[1] = w;
+        o[2] = w;
+    }
+}
+
+/// `o' = bg + w · (o − bg)` per channel, Q15 weights already spread per channel.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn blend_channels(channels: &mut [u8], weights: &[u16], bg: &[i16]) {
     let n = channels.len().min(weights.len()).min(bg.len());
     let (channels, weights, bg) = (&mut channels[..n], &weights[..n], &bg[..n]);
     for i in 0..n {
-        channels[i] = round_to_u8(weights[i].mul_add(f32::from(channels[i]) - bg[i], bg[i]));
+        channels[i] = blend_q15_channel(channels[i], weights[i], bg[i]);
     }
 }
 
-/// [`blend_channels`] with the weights interpolated on the fly: `m = a + t · d` (`d = b − a`).
+/// Q15 weights of `a + t · (b − a)`: the vertical pass of the attention mask, straight to
+/// blending weights.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn blend_channels_lerp(channels: &mut [u8], a: &[f32], d: &[f32], t: f32, bg: &[f32]) {
-    let n = channels.len().min(a.len()).min(d.len()).min(bg.len());
-    let (channels, a, d, bg) = (&mut channels[..n], &a[..n], &d[..n], &bg[..n]);
+pub(crate) fn lerp_row_q15(out: &mut [u16], a: &[f32], b: &[f32], t: f32) {
+    let n = out.len().min(a.len()).min(b.len());
+    let (out, a, b) = (&mut out[..n], &a[..n], &b[..n]);
     for i in 0..n {
-        let m = t.mul_add(d[i], a[i]);
-        channels[i] = round_to_u8(m.mul_add(f32::from(channels[i]) - bg[i], bg[i]));
+        out[i] = q15(a[i] + t * (b[i] - a[i]));
     }
 }
 
@@ -54,21 +78,12 @@ pub(crate) fn lerp_row(out: &mut [f32], a: &[f32], b: &[f32], t: f32) {
     }
 }
 
-/// `out = a − b`.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn sub_rows(out: &mut [f32], a: &[f32], b: &[f32]) {
-    for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
-        *o = x - y;
-    }
-}
-
-/// `1/√x` to ~1e-7 relative error from the classic bit-level estimate and three Newton steps:
-/// no division or square root, so it vectorises at full width.
+/// `1/√x` to 5e-6 relative error (so cone masks stay within 1e-5) from the classic bit-level
+/// estimate and two Newton steps: no division or square root, so it vectorises at full width.
 #[inline(always)]
 fn inv_sqrt(x: f32) -> f32 {
     let mut y = f32::from_bits(0x5f37_59df - (x.to_bits() >> 1));
     let half = 0.5 * x;
-    y *= 1.5 - half * y * y;
     y *= 1.5 - half * y * y;
     y *= 1.5 - half * y * y;
     y
@@ -106,17 +121,28 @@ mod tests {
     fn inv_sqrt_is_accurate() {
         for x in [1e-10f32, 1e-6, 0.25, 1.0, 2.0, 3.7, 1e3, 1e6, 5e7] {
             let rel = (inv_sqrt(x) * x.sqrt() - 1.0).abs();
-            assert!(rel < 1e-6, "{x}: {rel}");
+            assert!(rel < 5e-6, "{x}: {rel}");
         }
     }
 
+    /// Exhaustive over bytes and a fine grid of weights: within 1 of the exactly rounded
+    /// blend, and exact whenever the true value is not within 0.03 of a tie.
     #[test]
-    fn rounding_is_to_nearest_even() {
-        assert_eq!(round_to_u8(0.49), 0);
-        assert_eq!(round_to_u8(0.5), 0);
-        assert_eq!(round_to_u8(1.5), 2);
-        assert_eq!(round_to_u8(254.6), 255);
-        assert_eq!(round_to_u8(255.4), 255);
-        assert_eq!(round_to_u8(-0.4), 0);
+    fn fixed_point_blend_is_nearly_exact() {
+        for o in 0..=255u8 {
+            for bg in [0i16, 1, 77, 128, 200, 255] {
+                for k in 0..=400 {
+                    let m = k as f32 / 400.0;
+                    let exact = f64::from(bg) + f64::from(m) * (f64::from(o) - f64::from(bg));
+                    let got = f64::from(blend_q15_channel(o, q15(m), bg));
+                    assert!(
+                        (got - exact).abs() <= 0.5 + 0.03,
+                        "o={o} bg={bg} m={m}: {got} vs {exact}"
+                    );
+                }
+            }
+        }
+        assert_eq!(blend_q15_channel(200, q15(1.0), 128), 200);
+        assert_eq!(blend_q15_channel(3, q15(0.0), 128), 128);
     }
 }

@@ -16,11 +16,11 @@ mod pose;
 mod schedule;
 
 pub use ablation::{BLUR_KERNEL_SIZE, gaussian_blur_9x9, random_blur_fires};
-pub use action::{ActionCone, ConeProjection, action_mask, project_cone};
+pub use action::{ActionCone, ConeProjection, action_guide, action_mask, project_cone};
 pub use attention::{AttentionGrid, AttentionMasker, attention_mask};
 pub use blend::{DEFAULT_BACKGROUND, blend, blend_into};
 pub use camera::{CameraPose, ImageTransform, Intrinsics, PinholeCamera};
 pub use error::{GuidanceError, NotApplicable};
-pub use frame::{Mask, MaskOutcome, RgbFrame};
+pub use frame::{GuideOutcome, Mask, MaskOutcome, RgbFrame};
 pub use pose::{EefPose, Orientation};
 pub use schedule::{AttentionFrequency, BlurSchedule, PRESETS, Preset, Schedule, StepPlan, preset};

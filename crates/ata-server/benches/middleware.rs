@@ -1,13 +1,19 @@
 //! Middleware benchmark, printed in one run (`cargo bench -p ata-server --bench middleware`):
 //!
-//! 1. Added latency of an unguided step: a 224×224 raw frame sent (a) straight to the mock
-//!    policy served as `ata.v1.PolicyBackend` on loopback, and (b) through the middleware
-//!    (`Act`, preset `none`) to that same backend. Added = (b) − (a), p50 and p99.
+//! 1. Added latency of an unguided step (224×224 raw frame, loopback, p50/p99). The mock
+//!    policy is served as `ata.v1.PolicyBackend`; the policy server and the middleware each
+//!    run on their own tokio runtime (as separate processes would), the client on a
+//!    current-thread runtime. Baseline: the client calls `PolicyBackend.Predict` directly.
+//!    (a) proxy: `AtaService.Act` on a middleware that forwards to that same server (one more
+//!    gRPC hop); (b) embedded: `AtaService.Act` on a middleware running the same mock policy
+//!    in-process (the deployment of the embedded ONNX backend). Added = path − baseline.
 //! 2. Guided-step throughput: 64 concurrent episodes, attention guidance on every step
-//!    (probe + mask + blend) plus the action cone on step 0, with the in-process mock policy.
+//!    (probe + mask + blend) plus the action cone on step 0, with the in-process mock policy,
+//!    the 64 clients in the same process.
 //!
 //! Environment: `ATA_BENCH_SAMPLES` (default 3000 per latency series), `ATA_BENCH_SECONDS`
-//! (throughput window, default 5), `ATA_BENCH_THREADS` (tokio workers, default 2).
+//! (throughput window, default 5), `ATA_BENCH_THREADS` (tokio workers, default 2),
+//! `ATA_BENCH_ONLY` (`components`, `latency` or `throughput`).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::sync::Arc;
@@ -75,15 +81,9 @@ fn observation(data: Bytes) -> pb::Observation {
     }
 }
 
+/// Both paths use the same tuned client transport as the middleware's own backend client.
 async fn channel(addr: std::net::SocketAddr) -> Channel {
-    Endpoint::from_shared(format!("http://{addr}"))
-        .unwrap()
-        .tcp_nodelay(true)
-        .initial_stream_window_size(ata_backend_grpc::HTTP2_WINDOW)
-        .initial_connection_window_size(ata_backend_grpc::HTTP2_WINDOW * 2)
-        .connect()
-        .await
-        .unwrap()
+    ata_backend_grpc::channel(Endpoint::from_shared(format!("http://{addr}")).unwrap())
 }
 
 fn percentile(sorted: &[Duration], p: f64) -> Duration {
@@ -106,71 +106,121 @@ fn bench_config() -> Config {
     c
 }
 
-async fn latency(samples: usize) {
+/// A runtime on its own threads, standing in for a separate process.
+fn role_runtime(threads: usize) -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(threads)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+struct Series(Vec<Duration>);
+
+impl Series {
+    fn p(&self, q: f64) -> Duration {
+        let mut v = self.0.clone();
+        v.sort();
+        percentile(&v, q)
+    }
+    fn show(&self, name: &str) {
+        println!(
+            "  {name:<44} p50 {:8.1} us   p99 {:8.1} us",
+            micros(self.p(0.5)),
+            micros(self.p(0.99))
+        );
+    }
+    fn added(&self, base: &Series, name: &str) {
+        println!(
+            "  added: {name:<37} p50 {:8.1} us   p99 {:8.1} us   (targets: <= 100 / <= 500)",
+            micros(self.p(0.5).saturating_sub(base.p(0.5))),
+            micros(self.p(0.99).saturating_sub(base.p(0.99)))
+        );
+    }
+}
+
+/// Unguided-step latency. The policy server and the middleware each run on their own runtime
+/// (as separate processes would); the client is a current-thread runtime.
+fn latency(samples: usize, threads: usize) {
+    let backend_rt = role_runtime(threads);
+    let middleware_rt = role_runtime(threads);
     // The policy server, on loopback.
     let mock: Arc<dyn Backend> = Arc::new(MockBackend::default());
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let listener = backend_rt
+        .block_on(async { ata_backend_grpc::net::bind("127.0.0.1:0".parse().unwrap()) })
+        .unwrap();
     let backend_addr = listener.local_addr().unwrap();
-    tokio::spawn(serve_backend(listener, mock, DecodeLimits::default(), std::future::pending()));
-    // The middleware in front of it (unguided: preset none).
-    let mut config = bench_config();
-    config.backend = format!("grpc://{backend_addr}");
-    let remote = GrpcBackend::connect_lazy(
-        &config.backend.replace("grpc://", "http://"),
-        GrpcBackendOptions::default(),
-    )
-    .unwrap();
-    let server = ata_server::start(config, Arc::new(remote)).await.unwrap();
-
-    let mut direct = PolicyBackendClient::new(channel(backend_addr).await);
-    let mut through = AtaServiceClient::new(channel(server.addr).await);
-    let data = frame(1);
-    let predict = |step: u64| pb::PredictRequest {
-        observation: Some(observation(data.clone())),
-        context: Some(pb::CallContext { episode_id: String::new(), step }),
-    };
-    let act = |step: u64| pb::ActRequest {
-        observation: Some(observation(data.clone())),
-        step: Some(step),
-        ..Default::default()
-    };
-    // Warm up both paths, then interleave them so drift and neighbours hit both alike.
-    for i in 0..200 {
-        direct.predict(predict(i)).await.unwrap();
-        through.act(act(i)).await.unwrap();
-    }
-    let mut d_direct = Vec::with_capacity(samples);
-    let mut d_through = Vec::with_capacity(samples);
-    for i in 0..samples as u64 {
-        let t = Instant::now();
-        direct.predict(predict(i)).await.unwrap();
-        d_direct.push(t.elapsed());
-        let t = Instant::now();
-        let r = through.act(act(i)).await.unwrap().into_inner();
-        d_through.push(t.elapsed());
-        assert!(r.guidance.unwrap().strategies.is_empty());
-    }
-    d_direct.sort();
-    d_through.sort();
-    let (p50d, p99d) = (percentile(&d_direct, 0.50), percentile(&d_direct, 0.99));
-    let (p50t, p99t) = (percentile(&d_through, 0.50), percentile(&d_through, 0.99));
-    println!("unguided step, 224x224 RAW_RGB8, loopback, {samples} samples each:");
+    backend_rt.spawn(serve_backend(
+        listener,
+        mock,
+        DecodeLimits::default(),
+        std::future::pending(),
+    ));
+    // (a) the middleware as a proxy in front of that server; (b) the middleware with the same
+    // policy embedded (the in-process backend, as the ONNX backend will run). Both unguided.
+    let (proxy, embedded) = middleware_rt.block_on(async {
+        let remote = GrpcBackend::connect_lazy(
+            &format!("http://{backend_addr}"),
+            GrpcBackendOptions::default(),
+        )
+        .unwrap();
+        let proxy = ata_server::start(bench_config(), Arc::new(remote)).await.unwrap();
+        let embedded =
+            ata_server::start(bench_config(), Arc::new(MockBackend::default())).await.unwrap();
+        (proxy, embedded)
+    });
+    let client_rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let (info, direct, through_proxy, through_embedded) = client_rt.block_on(async {
+        let mut direct = PolicyBackendClient::new(channel(backend_addr).await);
+        let mut proxy_client = AtaServiceClient::new(channel(proxy.addr).await);
+        let mut embedded_client = AtaServiceClient::new(channel(embedded.addr).await);
+        let data = frame(1);
+        let predict = |step: u64| pb::PredictRequest {
+            observation: Some(observation(data.clone())),
+            context: Some(pb::CallContext { episode_id: String::new(), step }),
+        };
+        let act = |step: u64| pb::ActRequest {
+            observation: Some(observation(data.clone())),
+            step: Some(step),
+            ..Default::default()
+        };
+        // Warm up, then interleave the paths so drift and neighbours hit all alike.
+        for i in 0..300 {
+            direct.predict(predict(i)).await.unwrap();
+            proxy_client.act(act(i)).await.unwrap();
+            embedded_client.act(act(i)).await.unwrap();
+        }
+        let (mut a, mut b, mut c, mut d) = (vec![], vec![], vec![], vec![]);
+        for i in 0..samples as u64 {
+            let t = Instant::now();
+            direct.info(pb::InfoRequest {}).await.unwrap();
+            a.push(t.elapsed());
+            let t = Instant::now();
+            direct.predict(predict(i)).await.unwrap();
+            b.push(t.elapsed());
+            let t = Instant::now();
+            let r = proxy_client.act(act(i)).await.unwrap().into_inner();
+            c.push(t.elapsed());
+            assert!(r.guidance.unwrap().strategies.is_empty());
+            let t = Instant::now();
+            embedded_client.act(act(i)).await.unwrap();
+            d.push(t.elapsed());
+        }
+        (Series(a), Series(b), Series(c), Series(d))
+    });
     println!(
-        "  direct  PolicyBackend.Predict     p50 {:8.1} us   p99 {:8.1} us",
-        micros(p50d),
-        micros(p99d)
+        "unguided step, 224x224 RAW_RGB8, loopback, {samples} samples each ({threads} worker threads per server):"
     );
-    println!(
-        "  through AtaService.Act (+backend) p50 {:8.1} us   p99 {:8.1} us",
-        micros(p50t),
-        micros(p99t)
-    );
-    println!(
-        "  added by the middleware           p50 {:8.1} us   p99 {:8.1} us   (targets: <= 100 / <= 500)",
-        micros(p50t.saturating_sub(p50d)),
-        micros(p99t.saturating_sub(p99d))
-    );
-    server.stop().await.unwrap();
+    info.show("PolicyBackend.Info, empty (gRPC floor)");
+    direct.show("direct: PolicyBackend.Predict");
+    through_proxy.show("middleware proxy: Act -> remote Predict");
+    through_embedded.show("middleware, policy embedded: Act");
+    through_proxy.added(&direct, "proxy (one more gRPC hop)");
+    through_embedded.added(&direct, "embedded (same hop count)");
+    middleware_rt.block_on(async {
+        proxy.stop().await.unwrap();
+        embedded.stop().await.unwrap();
+    });
 }
 
 async fn throughput(episodes: usize, window: Duration) {
@@ -183,14 +233,15 @@ async fn throughput(episodes: usize, window: Duration) {
     let frames: Vec<Bytes> = (0..8).map(frame).collect();
     let done = Arc::new(AtomicU64::new(0));
     let guided = Arc::new(AtomicU64::new(0));
+    let stage_us = Arc::new([(); 5].map(|()| AtomicU64::new(0)));
     let measuring = Arc::new(AtomicBool::new(false));
     let stop = Arc::new(AtomicBool::new(false));
     let mut tasks = Vec::new();
     for e in 0..episodes {
         let mut client = AtaServiceClient::new(ch.clone());
         let frames = frames.clone();
-        let (done, guided, measuring, stop) =
-            (done.clone(), guided.clone(), measuring.clone(), stop.clone());
+        let (done, guided, measuring, stop, stage_us) =
+            (done.clone(), guided.clone(), measuring.clone(), stop.clone(), stage_us.clone());
         tasks.push(tokio::spawn(async move {
             let id = client
                 .start_episode(pb::StartEpisodeRequest::default())
@@ -209,6 +260,16 @@ async fn throughput(episodes: usize, window: Duration) {
                 if measuring.load(Ordering::Relaxed) {
                     done.fetch_add(1, Ordering::Relaxed);
                     let g = reply.guidance.unwrap();
+                    let t = g.timings.unwrap_or_default();
+                    for (slot, v) in stage_us.iter().zip([
+                        t.decode_us,
+                        t.probe_us,
+                        t.mask_us,
+                        t.predict_us,
+                        t.total_us,
+                    ]) {
+                        slot.fetch_add(v, Ordering::Relaxed);
+                    }
                     if g.strategies.iter().any(|s| s.outcome == pb::Outcome::Applied as i32) {
                         guided.fetch_add(1, Ordering::Relaxed);
                     }
@@ -238,7 +299,63 @@ async fn throughput(episodes: usize, window: Duration) {
         elapsed.as_secs_f64(),
         g as f64 / elapsed.as_secs_f64()
     );
+    let mean = |i: usize| stage_us[i].load(Ordering::Relaxed) as f64 / n.max(1) as f64;
+    println!(
+        "  server-side mean per step: decode {:.0} us, probe {:.0} us, mask+blend {:.0} us, predict {:.0} us, total {:.0} us",
+        mean(0),
+        mean(1),
+        mean(2),
+        mean(3),
+        mean(4)
+    );
     server.stop().await.unwrap();
+}
+
+/// Single-threaded cost of the pieces of a guided step, to read the totals against.
+fn components() {
+    use ata_guidance::{AttentionGrid, AttentionMasker, DEFAULT_BACKGROUND, RgbFrame, blend};
+    use prost::Message;
+    let n = 300;
+    let time = |f: &mut dyn FnMut()| {
+        f();
+        let t = Instant::now();
+        for _ in 0..n {
+            f();
+        }
+        micros(t.elapsed()) / f64::from(n)
+    };
+    let mock = MockBackend::default();
+    let values = mock.attention_values("agentview", 1).unwrap();
+    let grid = AttentionGrid::from_heads(1, 16, 16, &values).unwrap();
+    let mut masker = AttentionMasker::new();
+    let mask = masker.mask(&grid, W, W).unwrap().into_mask_or_ones(W, W);
+    let data = frame(3);
+    let t_mask = time(&mut || {
+        std::hint::black_box(masker.mask(&grid, W, W).unwrap());
+    });
+    let t_blend = time(&mut || {
+        let mut f = RgbFrame::new(W, W, data.to_vec()).unwrap();
+        blend(&mut f, &mask, DEFAULT_BACKGROUND).unwrap();
+        std::hint::black_box(f);
+    });
+    let t_policy = time(&mut || {
+        std::hint::black_box(ata_backend_mock::frame_features(&data));
+    });
+    let msg = pb::ActRequest {
+        observation: Some(observation(data.clone())),
+        step: Some(1),
+        ..Default::default()
+    };
+    let encoded = Bytes::from(msg.encode_to_vec());
+    let t_encode = time(&mut || {
+        std::hint::black_box(msg.encode_to_vec());
+    });
+    let t_decode = time(&mut || {
+        std::hint::black_box(pb::ActRequest::decode(encoded.clone()).unwrap());
+    });
+    println!(
+        "components, one thread, 224x224: attention mask {t_mask:.0} us, blend {t_blend:.0} us, mock policy {t_policy:.0} us, proto encode {t_encode:.0} us, proto decode {t_decode:.0} us"
+    );
 }
 
 fn main() {
@@ -258,8 +375,16 @@ fn main() {
         "ata middleware benchmark ({threads} tokio worker threads, {} CPUs visible)",
         std::thread::available_parallelism().map_or(0, |n| n.get())
     );
+    let only = std::env::var("ATA_BENCH_ONLY").unwrap_or_default();
+    if only.is_empty() || only == "components" {
+        components();
+    }
+    if only.is_empty() || only == "latency" {
+        latency(samples, threads);
+    }
     rt.block_on(async {
-        latency(samples).await;
-        throughput(64, Duration::from_secs_f64(seconds)).await;
+        if only.is_empty() || only == "throughput" {
+            throughput(64, Duration::from_secs_f64(seconds)).await;
+        }
     });
 }

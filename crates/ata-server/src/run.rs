@@ -14,7 +14,6 @@ use ata_proto::v1::ata_service_server::AtaServiceServer;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic_health::ServingStatus;
 
 use crate::app::{App, HEALTH_SERVICES};
@@ -87,8 +86,7 @@ pub fn backend_from_config(config: &Config) -> anyhow::Result<Arc<dyn Backend>> 
 /// Binds `config.listen` (port 0 picks a free one) and starts serving with `backend`.
 pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<RunningServer> {
     config.validate()?;
-    let listener = TcpListener::bind(config.listen)
-        .await
+    let listener = ata_backend_grpc::net::bind(config.listen)
         .with_context(|| format!("binding listen address {}", config.listen))?;
     let addr = listener.local_addr()?;
     let metrics = Arc::new(Metrics::new()?);
@@ -143,8 +141,10 @@ pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<
         .add_service(service);
     let rx = shutdown_rx.clone();
     let task = tokio::spawn(async move {
-        let serve = router
-            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), until_true(rx.clone()));
+        let serve = router.serve_with_incoming_shutdown(
+            ata_backend_grpc::incoming(listener),
+            until_true(rx.clone()),
+        );
         tokio::pin!(serve);
         tokio::select! {
             r = &mut serve => r.context("gRPC server failed")?,
@@ -167,7 +167,11 @@ pub fn init_tracing(format: LogFormat, filter: &str) -> anyhow::Result<()> {
         Ok(f) => f,
         Err(_) => EnvFilter::try_new(filter).with_context(|| format!("log filter {filter:?}"))?,
     };
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    use std::io::IsTerminal;
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_writer(std::io::stderr);
     // An already installed subscriber (tests, embedding) is kept.
     let _ = match format {
         LogFormat::Json => builder.json().try_init(),
@@ -244,8 +248,7 @@ pub struct MockBackendArgs {
 pub fn mock_backend(args: MockBackendArgs) -> anyhow::Result<()> {
     init_tracing(LogFormat::Text, "info")?;
     runtime()?.block_on(async move {
-        let listener = TcpListener::bind(args.listen)
-            .await
+        let listener = ata_backend_grpc::net::bind(args.listen)
             .with_context(|| format!("binding {}", args.listen))?;
         let addr = listener.local_addr()?;
         let config = MockConfig {
