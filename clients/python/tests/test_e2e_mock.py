@@ -312,13 +312,8 @@ def test_same_actions_as_the_rust_mock(ata_binary: Path, client: AtaClient, tmp_
                 assert a.guidance.strategies or t % 3  # guided steps compared too
 
 
-@pytest.mark.xfail(
-    reason="ata serve maps a backend call that runs past --backend-timeout-ms to INTERNAL "
-    "('backend error: Cancelled: Timeout expired', tonic's own client timeout) instead of DEADLINE_EXCEEDED "
-    "as backend.proto and ata.proto specify",
-    strict=False,
-)
 def test_backend_deadline_is_deadline_exceeded(ata_binary: Path, py_mock: Any, tmp_path: Path) -> None:
+    """A backend that runs past --backend-timeout-ms gives the controller DEADLINE_EXCEEDED (backend.proto)."""
     policy, server = py_mock
     extra = ("--backend-timeout-ms", "300", "--backend-retries", "0")
     with support.ata_serve(f"grpc://{server.target}", tmp_path, *extra) as addr, AtaClient(addr, timeout=20) as c:

@@ -147,9 +147,14 @@ async fn expected_actions(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_episode_is_guided_on_schedule_by_the_onnx_model() {
+    // The server is configured exactly like `ata serve --backend onnx:PATH`; a second instance
+    // of the same model computes the expected actions.
+    let mut served = config();
+    served.backend = format!("onnx:{}", testdata("tiny_vla.onnx").display());
+    let server_backend = ata_server::backend_from_config(&served).unwrap();
+    let server = ata_server::start(served, server_backend).await.unwrap();
     let backend =
         Arc::new(OnnxBackend::load(testdata("tiny_vla.onnx"), &OnnxOptions::default()).unwrap());
-    let server = ata_server::start(config(), backend.clone()).await.unwrap();
     let mut c = client(server.addr).await;
     let d = c.describe(pb::DescribeRequest {}).await.unwrap().into_inner().backend.unwrap();
     assert_eq!((d.name.as_str(), d.num_layers, d.cameras.len()), ("ata-tiny-vla", 3, 2));

@@ -296,15 +296,25 @@ async fn bad_observations_are_rejected_with_the_field() {
     assert!(predict(good).await.is_ok());
 }
 
-#[tokio::test]
-async fn a_slow_call_answers_deadline_exceeded() {
-    let options =
-        OnnxOptions { timeout: std::time::Duration::from_micros(1), ..Default::default() };
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_calls_answer_deadline_exceeded() {
+    // One inference thread, ~1.6 ms a run: of 8 calls at once, the later ones wait far
+    // longer than the 2 ms timeout (timer granularity is 1 ms, so one call alone may pass).
+    let options = OnnxOptions {
+        workers: 1,
+        intra_threads: 1,
+        timeout: std::time::Duration::from_millis(2),
+        ..Default::default()
+    };
     let b = load("tiny_vla.onnx", &options);
     let obs = observation(&cases()["tiny_vla"]["cases"][0]);
     let ctx = CallContext::default();
-    match b.predict(PredictRequest { observation: &obs, context: &ctx }).await {
-        Err(BackendError::DeadlineExceeded(m)) => assert!(m.contains("timeout"), "{m}"),
-        other => panic!("expected DeadlineExceeded, got {other:?}"),
-    }
+    let calls = (0..8).map(|_| b.predict(PredictRequest { observation: &obs, context: &ctx }));
+    let results = futures_join_all(calls).await;
+    let late = results
+        .iter()
+        .filter(|r| matches!(r, Err(BackendError::DeadlineExceeded(m)) if m.contains("timeout")))
+        .count();
+    let ok = results.iter().filter(|r| r.is_ok()).count();
+    assert!(late > 0 && late + ok == 8, "{results:?}");
 }

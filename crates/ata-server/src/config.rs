@@ -82,6 +82,40 @@ pub struct MockSection {
     pub attention_latency_us: u64,
 }
 
+/// The embedded ONNX Runtime backend (`[onnx]`); see `crates/ata-backend-onnx` for the model
+/// contract.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OnnxSection {
+    /// `libonnxruntime.so.1.23.2`; unset: `ORT_DYLIB_PATH`, then the onnxruntime wheel of
+    /// `$VIRTUAL_ENV` or of a `.venv` above the working directory or the executable.
+    pub library: Option<PathBuf>,
+    /// Inference threads, each with its own session.
+    pub workers: usize,
+    /// Calls that may wait for a free inference thread before RESOURCE_EXHAUSTED.
+    pub queue_depth: usize,
+    /// ONNX Runtime intra-op threads per session (0: cores / workers).
+    pub intra_threads: usize,
+    /// Let intra-op threads spin between calls.
+    pub spinning: bool,
+    /// Run the model once at start-up to check its real output shapes.
+    pub warm_up: bool,
+}
+
+impl Default for OnnxSection {
+    fn default() -> Self {
+        let o = ata_backend_onnx::OnnxOptions::default();
+        Self {
+            library: o.library_path,
+            workers: o.workers,
+            queue_depth: o.queue_depth,
+            intra_threads: o.intra_threads,
+            spinning: o.spinning,
+            warm_up: o.warm_up,
+        }
+    }
+}
+
 /// The whole server configuration. Every field has a working default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -90,7 +124,8 @@ pub struct Config {
     pub listen: SocketAddr,
     /// Prometheus `/metrics` HTTP listen address; empty or `off` disables it.
     pub metrics_listen: String,
-    /// `mock` (built-in), or a remote PolicyBackend: `grpc://host:port` / `http://host:port`.
+    /// `mock` (built-in), a remote PolicyBackend (`grpc://host:port` / `http://host:port`) or an
+    /// embedded ONNX policy (`onnx:PATH`).
     pub backend: String,
     /// Deadline of each backend call, milliseconds.
     pub backend_timeout_ms: u64,
@@ -116,6 +151,8 @@ pub struct Config {
     pub guidance: GuidanceSection,
     /// Built-in mock backend settings.
     pub mock: MockSection,
+    /// Embedded ONNX Runtime backend settings (`backend = "onnx:PATH"`).
+    pub onnx: OnnxSection,
 }
 
 impl Default for Config {
@@ -136,6 +173,7 @@ impl Default for Config {
             log_filter: "info".into(),
             guidance: GuidanceSection::default(),
             mock: MockSection::default(),
+            onnx: OnnxSection::default(),
         }
     }
 }
@@ -153,7 +191,8 @@ pub struct ServeArgs {
     /// Prometheus /metrics listen address (`off` disables).
     #[arg(long, env = "ATA_METRICS_LISTEN")]
     pub metrics_listen: Option<String>,
-    /// Policy backend: `mock`, or `grpc://host:port` for a remote ata.v1.PolicyBackend.
+    /// Policy backend: `mock`, `grpc://host:port` for a remote ata.v1.PolicyBackend, or
+    /// `onnx:PATH` for an ONNX policy run in-process.
     #[arg(long, env = "ATA_BACKEND")]
     pub backend: Option<String>,
     /// Default guidance preset (paper configuration) or `none`.
@@ -318,10 +357,12 @@ pub enum BackendSpec {
     Mock,
     /// A remote PolicyBackend at this URI.
     Grpc(String),
+    /// An ONNX policy run in-process by ONNX Runtime.
+    Onnx(PathBuf),
 }
 
 impl BackendSpec {
-    /// Parses `mock`, `grpc://host:port`, `http://host:port`.
+    /// Parses `mock`, `grpc://host:port`, `http://host:port`, `onnx:PATH`.
     pub fn parse(text: &str) -> anyhow::Result<Self> {
         let t = text.trim();
         if t == "mock" {
@@ -333,10 +374,13 @@ impl BackendSpec {
         if t.starts_with("http://") {
             return Ok(Self::Grpc(t.to_string()));
         }
-        if t.starts_with("onnx:") {
-            bail!("backend: the embedded ONNX backend is not available in this build yet");
+        if let Some(path) = t.strip_prefix("onnx:") {
+            if path.is_empty() {
+                bail!("backend: `onnx:` needs the model's path, e.g. onnx:policy.onnx");
+            }
+            return Ok(Self::Onnx(PathBuf::from(path)));
         }
-        bail!("backend: must be `mock` or `grpc://host:port`, got {t:?}")
+        bail!("backend: must be `mock`, `grpc://host:port` or `onnx:PATH`, got {t:?}")
     }
 }
 

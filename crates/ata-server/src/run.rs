@@ -80,6 +80,23 @@ pub fn backend_from_config(config: &Config) -> anyhow::Result<Arc<dyn Backend>> 
             };
             Arc::new(GrpcBackend::connect_lazy(&uri, options)?)
         }
+        BackendSpec::Onnx(path) => {
+            let o = &config.onnx;
+            let options = ata_backend_onnx::OnnxOptions {
+                library_path: o.library.clone(),
+                workers: o.workers,
+                queue_depth: o.queue_depth,
+                intra_threads: o.intra_threads,
+                spinning: o.spinning,
+                warm_up: o.warm_up,
+                timeout: Duration::from_millis(config.backend_timeout_ms),
+            };
+            // Loading blocks for a moment (reads and warms up the model); it happens once, at
+            // start-up, before any call is served.
+            let backend = ata_backend_onnx::OnnxBackend::load(&path, &options)
+                .with_context(|| format!("backend onnx:{}", path.display()))?;
+            Arc::new(backend)
+        }
     })
 }
 

@@ -191,6 +191,8 @@ class MockPolicy:
         self._failures: dict[str, deque[AtaError]] = {"predict": deque(), "attention": deque(), "info": deque()}
         self.predict_latency_s = self.config.predict_latency_s
         self.attention_latency_s = self.config.attention_latency_s
+        self._idle = threading.Condition(self._lock)
+        self._in_flight = 0
 
     # -- control --------------------------------------------------------------------------------
 
@@ -198,6 +200,20 @@ class MockPolicy:
         """Make the next ``times`` calls of ``method`` (``predict``, ``attention``, ``info``) raise ``error``."""
         with self._lock:
             self._failures[method].extend([error] * times)
+
+    def wait_idle(self, timeout: float = 10.0) -> bool:
+        """Wait until no predict/attention call is running (e.g. one its caller gave up on)."""
+        with self._idle:
+            return self._idle.wait_for(lambda: self._in_flight == 0, timeout)
+
+    def _enter(self) -> None:
+        with self._lock:
+            self._in_flight += 1
+
+    def _leave(self) -> None:
+        with self._idle:
+            self._in_flight -= 1
+            self._idle.notify_all()
 
     def clear(self) -> None:
         """Forget what was received."""
@@ -230,6 +246,13 @@ class MockPolicy:
                 )
 
     def predict(self, obs: Observation) -> npt.NDArray[np.float32]:
+        self._enter()
+        try:
+            return self._predict(obs)
+        finally:
+            self._leave()
+
+    def _predict(self, obs: Observation) -> npt.NDArray[np.float32]:
         self._maybe_fail("predict")
         if self.predict_latency_s > 0:
             time.sleep(self.predict_latency_s)
@@ -258,6 +281,15 @@ class MockPolicy:
 
     def attention(
         self, obs: Observation, layer: int, *, cameras: Sequence[str] = (), per_head: bool = False
+    ) -> dict[str, npt.NDArray[np.float32]]:
+        self._enter()
+        try:
+            return self._attention(obs, layer, cameras, per_head)
+        finally:
+            self._leave()
+
+    def _attention(
+        self, obs: Observation, layer: int, cameras: Sequence[str], per_head: bool
     ) -> dict[str, npt.NDArray[np.float32]]:
         self._maybe_fail("attention")
         if self.attention_latency_s > 0:
