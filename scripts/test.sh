@@ -12,4 +12,4 @@ cargo test --workspace --locked
 
 echo "== pytest"
 export ATA_BIN="$PWD/target/debug/ata" HF_HUB_OFFLINE=1
-.venv/bin/python -m pytest -q tests/golden clients/python/tests
+.venv/bin/python -m pytest -q tests/golden clients/python/tests crates/ata-backend-onnx/tests_py
