@@ -50,6 +50,7 @@ def ata_over_py_mock(
 @pytest.fixture()
 def client(ata_over_py_mock: str, py_mock: tuple[MockPolicy, BackendServer]) -> Iterator[AtaClient]:
     policy, _ = py_mock
+    assert policy.wait_idle(10.0)  # nothing left running from an earlier test
     policy.clear()
     with AtaClient(ata_over_py_mock, timeout=20.0) as c:
         c.wait_until_ready(10.0)

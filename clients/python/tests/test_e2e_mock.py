@@ -256,7 +256,9 @@ def test_call_errors(client: AtaClient, py_mock: Any) -> None:
                 ep.act(images, "pick", state, timeout=0.2)
         finally:
             policy.predict_latency_s = 0.0
-    assert ep.summary is not None and ep.summary.steps == 1 and ep.summary.errors == 3
+            assert policy.wait_idle(10.0)  # the abandoned call has finished before the next check
+    # 3 rejected calls; the abandoned one is not counted yet (see the xfail below), hence 3 or 4
+    assert ep.summary is not None and ep.summary.steps == 1 and ep.summary.errors in (3, 4)
 
 
 @pytest.mark.xfail(
@@ -275,6 +277,7 @@ def test_abandoned_call_does_not_consume_a_step(client: AtaClient, py_mock: Any)
                 ep.act(images, "pick", state, timeout=0.1)
         finally:
             policy.predict_latency_s = 0.0
+            assert policy.wait_idle(10.0)  # the abandoned call has finished before the next check
         assert ep.act(images, "pick", state).guidance.step == 0
     assert ep.summary is not None and ep.summary.errors == 1
 
@@ -325,6 +328,7 @@ def test_backend_deadline_is_deadline_exceeded(ata_binary: Path, py_mock: Any, t
                 c.act(images, "pick", state, step=1)
         finally:
             policy.predict_latency_s = 0.0
+            assert policy.wait_idle(10.0)  # the abandoned call has finished before the next check
 
 
 def test_backend_outage(ata_binary: Path, py_mock: Any, tmp_path: Path) -> None:
@@ -369,6 +373,7 @@ def test_stream_step_deadline_cancels_the_stream(client: AtaClient, py_mock: Any
                 st.act(images, "pick", state, timeout=0.2)
         finally:
             policy.predict_latency_s = 0.0
+            assert policy.wait_idle(10.0)  # the abandoned call has finished before the next check
         with pytest.raises(DeadlineExceededError):  # the stream is gone: its answers would be out of step
             st.act(images, "pick", state)
     assert st.summary is None

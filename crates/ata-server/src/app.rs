@@ -263,10 +263,11 @@ impl App {
                         "only allowed in stateless mode; set them in StartEpisode",
                     ));
                 }
-                let step = s.begin_step(r.step);
-                let context = CallContext { episode_id: s.id.clone(), step };
+                // Dropped unfinished if this future is cancelled: the step is given back.
+                let claim = s.begin_step(r.step);
+                let context = CallContext { episode_id: s.id.clone(), step: claim.step() };
                 let result = self.pipeline.run(&info, &s.guidance, context, observation).await;
-                s.finish_step(step, result.as_ref().map(|o| &o.report).map_err(|_| ()));
+                claim.finish(result.as_ref().map(|o| &o.report).map_err(|_| ()));
                 result
             }
         };

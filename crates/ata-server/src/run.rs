@@ -226,7 +226,8 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
 }
 
-/// `ata serve`: loads the configuration, serves until SIGINT/SIGTERM, drains, exits.
+/// `ata serve`: loads the configuration, serves until SIGINT/SIGTERM, drains, exits. Prints
+/// `listening on ADDR` on stdout once the gRPC port is bound (scripts wait for that line).
 pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let config = Config::load(&args)?;
     if args.print_config {
@@ -237,6 +238,7 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async move {
         let backend = backend_from_config(&config)?;
         let server = start(config, backend).await?;
+        println!("listening on {}", server.addr);
         shutdown_signal().await;
         tracing::info!("signal received: draining in-flight calls");
         server.stop().await

@@ -82,19 +82,20 @@ pub struct Session {
 
 impl Session {
     /// Claims the step index of a new call: the client's when given (counting continues from
-    /// it), else the next one.
-    pub fn begin_step(&self, client_step: Option<u64>) -> u64 {
+    /// it), else the next one. The claim must be [finished](StepClaim::finish); a claim dropped
+    /// unfinished (the controller cancelled or its deadline passed) counts as a failed call.
+    pub fn begin_step(&self, client_step: Option<u64>) -> StepClaim<'_> {
         let mut s = lock(&self.state);
         let step = client_step.unwrap_or(s.next_step);
         s.next_step = step.saturating_add(1);
         s.last_used = Instant::now();
-        step
+        StepClaim { session: self, step, finished: false }
     }
 
     /// Records the outcome of the call that claimed `step`. A failed call gives its index
     /// back (unless a later call already claimed the next one), so a controller that retries
     /// the same observation gets the same step.
-    pub fn finish_step(&self, step: u64, outcome: Result<&StepReport, ()>) {
+    fn finish_step(&self, step: u64, outcome: Result<&StepReport, ()>) {
         let mut s = lock(&self.state);
         if outcome.is_err() && s.next_step == step.saturating_add(1) {
             s.next_step = step;
@@ -110,6 +111,34 @@ impl Session {
 
     fn idle_since(&self) -> Instant {
         lock(&self.state).last_used
+    }
+}
+
+/// A step index claimed by one call of an episode.
+pub struct StepClaim<'a> {
+    session: &'a Session,
+    step: u64,
+    finished: bool,
+}
+
+impl StepClaim<'_> {
+    /// The claimed step index.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    /// Records how the call ended.
+    pub fn finish(mut self, outcome: Result<&StepReport, ()>) {
+        self.finished = true;
+        self.session.finish_step(self.step, outcome);
+    }
+}
+
+impl Drop for StepClaim<'_> {
+    fn drop(&mut self) {
+        if !self.finished {
+            self.session.finish_step(self.step, Err(()));
+        }
     }
 }
 
@@ -224,14 +253,29 @@ mod tests {
         let e = store.start(guidance()).err().unwrap();
         assert_eq!(e.code(), tonic::Code::ResourceExhausted);
         assert!(e.to_string().contains("limit is 2"));
-        assert_eq!(a.begin_step(None), 0);
-        assert_eq!(a.begin_step(None), 1);
-        assert_eq!(a.begin_step(Some(10)), 10);
-        assert_eq!(a.begin_step(None), 11);
-        assert_eq!(a.begin_step(None), 12);
-        a.finish_step(12, Err(()));
-        assert_eq!(a.begin_step(None), 12, "a failed step is claimed again");
-        assert_eq!(a.summary().errors, 1);
+        let report = StepReport {
+            step: 0,
+            plan: ata_guidance::StepPlan::default(),
+            layer: 0,
+            strategies: Vec::new(),
+            timings: Timings::default(),
+        };
+        let ok = |step: Option<u64>| {
+            let claim = a.begin_step(step);
+            let n = claim.step();
+            claim.finish(Ok(&report));
+            n
+        };
+        assert_eq!((ok(None), ok(None), ok(Some(10)), ok(None)), (0, 1, 10, 11));
+        let failed = a.begin_step(None);
+        assert_eq!(failed.step(), 12);
+        failed.finish(Err(()));
+        let abandoned = a.begin_step(None);
+        assert_eq!(abandoned.step(), 12, "a failed step is claimed again");
+        drop(abandoned);
+        assert_eq!(ok(None), 12, "an abandoned call does not consume its step");
+        assert_eq!(a.summary().steps, 5);
+        assert_eq!(a.summary().errors, 2);
         assert_eq!(store.get("nope").err().unwrap().code(), tonic::Code::NotFound);
         store.end(&a.id).unwrap();
         assert_eq!(store.get(&a.id).err().unwrap().code(), tonic::Code::NotFound);
