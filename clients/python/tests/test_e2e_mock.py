@@ -257,16 +257,10 @@ def test_call_errors(client: AtaClient, py_mock: Any) -> None:
         finally:
             policy.predict_latency_s = 0.0
             assert policy.wait_idle(10.0)  # the abandoned call has finished before the next check
-    # 3 rejected calls; the abandoned one is not counted yet (see the xfail below), hence 3 or 4
-    assert ep.summary is not None and ep.summary.steps == 1 and ep.summary.errors in (3, 4)
+    # 3 rejected calls and the abandoned one
+    assert ep.summary is not None and ep.summary.steps == 1 and ep.summary.errors == 4
 
 
-@pytest.mark.xfail(
-    reason="ata serve: a call abandoned by the client (deadline or cancel) drops the handler before "
-    "Session::finish_step, so it consumes its step and is counted neither in `steps` nor in `errors` "
-    "(ata.proto: 'a call that fails does not consume a step')",
-    strict=False,
-)
 def test_abandoned_call_does_not_consume_a_step(client: AtaClient, py_mock: Any) -> None:
     policy = py_mock[0]
     images, state, _ = step_inputs(0)
