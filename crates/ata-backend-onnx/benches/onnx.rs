@@ -133,6 +133,77 @@ fn raw_inputs(c: &Contract, obs: &Observation) -> Vec<(String, DynValue)> {
         .collect()
 }
 
+/// One step through `ata serve` (gRPC on loopback, stateless unary Act, no guidance) against
+/// the same backend called directly, interleaved: the middleware's share of a step.
+fn middleware_share(rt: &tokio::runtime::Runtime, model: &std::path::Path, iters: usize) {
+    use ata_proto::v1 as pb;
+    let options = OnnxOptions { intra_threads: 1, ..Default::default() };
+    let (Ok(served), Ok(direct)) =
+        (OnnxBackend::load(model, &options), OnnxBackend::load(model, &options))
+    else {
+        eprintln!("cannot load the model for the middleware run");
+        return;
+    };
+    let obs = observation(direct.contract());
+    let request = pb::ActRequest {
+        observation: Some(ata_backend_grpc::convert::observation_to_proto(&obs)),
+        step: Some(1),
+        ..Default::default()
+    };
+    let mut config = ata_server::Config {
+        listen: "127.0.0.1:0".parse().expect("addr"),
+        metrics_listen: "off".into(),
+        ..Default::default()
+    };
+    config.guidance.preset = "none".into();
+    let (server, mut client) = rt.block_on(async {
+        let server = ata_server::start(config, std::sync::Arc::new(served)).await.expect("start");
+        let url = format!("http://{}", server.addr);
+        let channel = tonic::transport::Endpoint::from_shared(url)
+            .expect("url")
+            .tcp_nodelay(true)
+            .connect()
+            .await
+            .expect("connect");
+        let client = pb::ata_service_client::AtaServiceClient::new(channel)
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20);
+        // The first Act waits until the server has read the backend's Info.
+        for _ in 0..200 {
+            let mut c: pb::ata_service_client::AtaServiceClient<tonic::transport::Channel> =
+                client.clone();
+            if c.act(request.clone()).await.is_ok() {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        (server, client)
+    });
+    let ctx = CallContext::default();
+    let (direct_t, through_t) = paired(
+        iters,
+        || {
+            rt.block_on(direct.predict(PredictRequest { observation: &obs, context: &ctx }))
+                .expect("predict");
+        },
+        || {
+            rt.block_on(client.act(request.clone())).expect("act");
+        },
+    );
+    println!(
+        "
+through the middleware (gRPC loopback, unguided stateless Act, intra_threads 1)"
+    );
+    line("backend predict, called directly", &direct_t);
+    line("Act through ata serve", &through_t);
+    println!(
+        "  -> middleware's share of a step: {:.1}% ({:+.1} us at p50)",
+        100.0 * (1.0 - us(direct_t.p50) / us(through_t.p50)),
+        us(through_t.p50) - us(direct_t.p50)
+    );
+    let _ = rt.block_on(server.stop());
+}
+
 fn main() {
     let model = std::env::var_os("ATA_ONNX_BENCH_MODEL").map(PathBuf::from).unwrap_or_else(|| {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("testdata").join("tiny_vla.onnx")
@@ -245,4 +316,5 @@ fn main() {
             println!("  -> backend's own share of the probe: {}", share(&probe, &raw_probe));
         }
     }
+    middleware_share(&rt, &model, iters.min(1000));
 }
