@@ -134,7 +134,10 @@ pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<
         shutdown_rx.clone(),
     ));
     if !app.refresh_backend().await {
-        tracing::warn!("the backend does not answer yet; serving NOT_SERVING until it does");
+        tracing::warn!(
+            "the backend is not ready (no answer yet, or the guidance does not fit it); \
+             serving NOT_SERVING until it is"
+        );
     }
     tokio::spawn(Arc::clone(&app).background());
     if let Some(l) = metrics_listener {
