@@ -1,6 +1,6 @@
 use ndarray::ArrayViewD;
 
-use crate::blend::RowBlender;
+use crate::blend::background_row;
 use crate::frame::check_size;
 use crate::kernels;
 use crate::{GuidanceError, GuideOutcome, Mask, MaskOutcome, NotApplicable, RgbFrame};
@@ -156,10 +156,17 @@ fn bilinear_taps(src: usize, dst: usize) -> Vec<Tap> {
 /// (a controller sends the same sizes every step).
 #[derive(Default)]
 pub struct AttentionMasker {
+    /// (grid rows, grid cols, width, height) the taps were computed for.
     key: (usize, usize, u32, u32),
-    col_taps: Vec<Tap>,
+    /// Horizontal taps as separate arrays (first source column, second, weight) for the
+    /// vectorised gather.
+    col_taps: (Vec<u32>, Vec<u32>, Vec<f32>),
     row_taps: Vec<Tap>,
+    /// The grid interpolated along rows: `grid rows x width`.
     rows: Vec<f32>,
+    /// `rows` once per channel in Q14, and twice the difference to the next grid row.
+    rows3: Vec<u16>,
+    diffs3: Vec<i16>,
 }
 
 impl AttentionMasker {
@@ -190,8 +197,8 @@ impl AttentionMasker {
     }
 
     /// Attention guidance in one pass, the fast path: blends `frame` row by row as the mask is
-    /// interpolated, without materialising the whole f32 mask. Same result as [`Self::mask`]
-    /// followed by [`crate::blend`].
+    /// interpolated (16-bit fixed point, Q14 weights), without materialising the f32 mask.
+    /// Within one level per channel of [`Self::mask`] followed by [`crate::blend`].
     pub fn guide(
         &mut self,
         grid: &AttentionGrid,
@@ -204,13 +211,26 @@ impl AttentionMasker {
             Err(reason) => return Ok(GuideOutcome::NotApplicable(reason)),
         };
         self.horizontal_pass(grid, &cells, width, height);
-        let w = width as usize;
-        let mut blender = RowBlender::new(w, bg);
-        let pixel_rows = frame.as_bytes_mut().chunks_exact_mut(w * 3);
-        for (px, &(y0, y1, t)) in pixel_rows.zip(&self.row_taps) {
-            let (a, b) = (&self.rows[y0 * w..][..w], &self.rows[y1 * w..][..w]);
-            kernels::lerp_row_q15(blender.weights_mut(), a, b, t);
-            blender.blend_row_q15(px);
+        // Each interpolated grid row once per channel in Q14 and twice its difference to the
+        // next row: an output row is then one fused lerp-and-blend pass with no spreading.
+        let (w, n3, last) = (width as usize, width as usize * 3, grid.rows - 1);
+        let mut q = vec![0u16; w];
+        self.rows3.resize(grid.rows * n3, 0);
+        for (row, row3) in self.rows.chunks_exact(w).zip(self.rows3.chunks_exact_mut(n3)) {
+            kernels::to_q14(&mut q, row);
+            kernels::spread3(row3, &q);
+        }
+        self.diffs3.resize(self.rows3.len(), 0);
+        for (g, d) in self.diffs3.chunks_exact_mut(n3).enumerate() {
+            let next = (g + 1).min(last);
+            kernels::double_diff(d, &self.rows3[next * n3..][..n3], &self.rows3[g * n3..][..n3]);
+        }
+        let bg_row = background_row(width as usize, bg);
+        let pixel_rows = frame.as_bytes_mut().chunks_exact_mut(n3);
+        for (px, &(y0, _, t)) in pixel_rows.zip(&self.row_taps) {
+            let t15 = (t * 32768.0).min(32767.0) as i16;
+            let (a, d2) = (&self.rows3[y0 * n3..][..n3], &self.diffs3[y0 * n3..][..n3]);
+            kernels::blend_channels_lerp_q14(px, a, d2, t15, &bg_row);
         }
         Ok(GuideOutcome::Applied)
     }
@@ -220,16 +240,19 @@ impl AttentionMasker {
         let w = width as usize;
         let key = (grid.rows, grid.cols, width, height);
         if self.key != key {
-            self.col_taps = bilinear_taps(grid.cols, w);
+            let taps = bilinear_taps(grid.cols, w);
+            self.col_taps = (
+                taps.iter().map(|&(x0, _, _)| x0 as u32).collect(),
+                taps.iter().map(|&(_, x1, _)| x1 as u32).collect(),
+                taps.iter().map(|&(_, _, t)| t).collect(),
+            );
             self.row_taps = bilinear_taps(grid.rows, height as usize);
             self.key = key;
         }
         self.rows.resize(grid.rows * w, 0.0);
+        let (i0, i1, t) = &self.col_taps;
         for (grid_row, row) in cells.chunks_exact(grid.cols).zip(self.rows.chunks_exact_mut(w)) {
-            for (v, &(x0, x1, t)) in row.iter_mut().zip(&self.col_taps) {
-                let (a, b) = (grid_row[x0], grid_row[x1]);
-                *v = a + t * (b - a);
-            }
+            kernels::gather_lerp(row, grid_row, i0, i1, t);
         }
     }
 }
@@ -305,7 +328,7 @@ mod tests {
     }
 
     #[test]
-    fn fused_guide_equals_mask_then_blend() {
+    fn fused_guide_is_within_one_level_of_mask_then_blend() {
         for (rows, cols, w, h) in [(16, 16, 224, 224), (8, 8, 64, 48), (7, 9, 37, 23)] {
             let g = grid(rows, cols, 11);
             let data: Vec<u8> = (0..w * h * 3).map(|i| (i * 13 % 256) as u8).collect();
@@ -318,7 +341,9 @@ mod tests {
             let mut separate = RgbFrame::new(w, h, data).unwrap();
             let mask = masker.mask(&g, w, h).unwrap();
             crate::blend(&mut separate, mask.mask().unwrap(), [128, 100, 90]).unwrap();
-            assert_eq!(fused, separate, "{rows}x{cols} -> {w}x{h}");
+            let worst =
+                fused.as_bytes().iter().zip(separate.as_bytes()).map(|(a, b)| a.abs_diff(*b)).max();
+            assert!(worst <= Some(1), "{rows}x{cols} -> {w}x{h}: {worst:?}");
         }
     }
 

@@ -50,16 +50,6 @@ impl RowBlender {
     /// Blends one row of interleaved pixels with its mask row.
     pub(crate) fn blend_row(&mut self, pixels: &mut [u8], mask: &[f32]) {
         kernels::to_q15(&mut self.weights, mask);
-        self.blend_row_q15(pixels);
-    }
-
-    /// Per-pixel Q15 weights of the next row, to fill before [`Self::blend_row_q15`].
-    pub(crate) fn weights_mut(&mut self) -> &mut [u16] {
-        &mut self.weights
-    }
-
-    /// Blends one row with the weights in [`Self::weights_mut`].
-    pub(crate) fn blend_row_q15(&mut self, pixels: &mut [u8]) {
         kernels::spread3(&mut self.weights3, &self.weights);
         kernels::blend_channels(pixels, &self.weights3, &self.bg);
     }

@@ -7,7 +7,8 @@ use multiversion::multiversion;
 // (`m · 32767`), and `bg + m · (o − bg)` is formed as `bg + (((o − bg) << 7) · w) >> 16`, which
 // leaves the result in units of 1/64 before the final rounding. The deviation from exact
 // float blending stays below 0.03 of a level, so results are the exactly rounded value except
-// within 0.03 of a tie, and never more than 1 away.
+// within 0.03 of a tie, and never more than 1 away. The fused attention row
+// (`blend_channels_lerp_q14`) uses Q14 weights and 1/32 units: below 0.06 of a level.
 
 /// Largest Q15 weight (`m = 1`).
 const Q15_ONE: f32 = 32767.0;
@@ -57,14 +58,56 @@ pub(crate) fn blend_channels(channels: &mut [u8], weights: &[u16], bg: &[i16]) {
     }
 }
 
-/// Q15 weights of `a + t · (b − a)`: the vertical pass of the attention mask, straight to
-/// blending weights.
+/// Attention guidance's fused row: per channel, the weight `w = a + t · d` (Q14 `a`, `d2 = 2 ·
+/// (next row − a)`, Q15 `t`, one high multiply) and the blend `bg + w · (o − bg)` (a second high
+/// multiply, the result in units of 1/32). Deviates from exact float blending by < 0.06 of a
+/// level, so it is the exactly rounded value except within 0.06 of a tie, never more than 1 off.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn lerp_row_q15(out: &mut [u16], a: &[f32], b: &[f32], t: f32) {
-    let n = out.len().min(a.len()).min(b.len());
-    let (out, a, b) = (&mut out[..n], &a[..n], &b[..n]);
+pub(crate) fn blend_channels_lerp_q14(
+    channels: &mut [u8],
+    a: &[u16],
+    d2: &[i16],
+    t: i16,
+    bg: &[i16],
+) {
+    let n = channels.len().min(a.len()).min(d2.len()).min(bg.len());
+    let (channels, a, d2, bg) = (&mut channels[..n], &a[..n], &d2[..n], &bg[..n]);
     for i in 0..n {
-        out[i] = q15(a[i] + t * (b[i] - a[i]));
+        let w = a[i] as i16 + ((i32::from(d2[i]) * i32::from(t)) >> 16) as i16;
+        let x = (i16::from(channels[i]) - bg[i]) << 7;
+        let y = ((i32::from(x) * i32::from(w)) >> 16) as i16;
+        channels[i] = (bg[i] + ((y + 16) >> 5)) as u8;
+    }
+}
+
+/// One row of the horizontal bilinear pass: `out[c] = row[i0[c]] + t[c] · (row[i1[c]] −
+/// row[i0[c]])`, indices clamped into the row so the gathers need no bounds checks.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn gather_lerp(out: &mut [f32], row: &[f32], i0: &[u32], i1: &[u32], t: &[f32]) {
+    let Some(last) = row.len().checked_sub(1) else { return };
+    let n = out.len().min(i0.len()).min(i1.len()).min(t.len());
+    let (out, i0, i1, t) = (&mut out[..n], &i0[..n], &i1[..n], &t[..n]);
+    for c in 0..n {
+        let a = row[(i0[c] as usize).min(last)];
+        let b = row[(i1[c] as usize).min(last)];
+        out[c] = a + t[c] * (b - a);
+    }
+}
+
+/// Q14 weights (`0..=16383`) of mask values in `[0, 1]`.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn to_q14(out: &mut [u16], mask: &[f32]) {
+    const MAGIC: f32 = 12_582_912.0;
+    for (o, &m) in out.iter_mut().zip(mask) {
+        *o = ((m * 16383.0 + MAGIC).to_bits() & 0xFFFF) as u16;
+    }
+}
+
+/// `out = 2 · (next − cur)` for Q14 rows (fits in i16).
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn double_diff(out: &mut [i16], next: &[u16], cur: &[u16]) {
+    for ((o, &n), &c) in out.iter_mut().zip(next).zip(cur) {
+        *o = 2 * (n as i16 - c as i16);
     }
 }
 
@@ -143,6 +186,30 @@ mod tests {
             }
         }
         assert_eq!(blend_q15_channel(200, q15(1.0), 128), 200);
+    }
+
+    /// The fused Q14 row: the interpolated weight and the blend together stay within 0.06 of a
+    /// level of exact float arithmetic.
+    #[test]
+    fn fused_q14_lerp_blend_is_nearly_exact() {
+        let (ma, mb) = (0.137f32, 0.912f32);
+        let q14 = |m: f32| (m * 16383.0).round() as u16;
+        let (a, b) = (q14(ma), q14(mb));
+        let d2 = 2 * (b as i16 - a as i16);
+        for k in 0..=64 {
+            let t = k as f32 / 64.0;
+            let t15 = (t * 32768.0).min(32767.0) as i16;
+            for bg in [0i16, 128, 255] {
+                let mut px: Vec<u8> = (0..=255).collect();
+                let n = px.len();
+                blend_channels_lerp_q14(&mut px, &vec![a; n], &vec![d2; n], t15, &vec![bg; n]);
+                for (o, &got) in px.iter().enumerate() {
+                    let m = f64::from(ma) + f64::from(t) * f64::from(mb - ma);
+                    let exact = f64::from(bg) + m * (o as f64 - f64::from(bg));
+                    assert!((f64::from(got) - exact).abs() <= 0.5 + 0.06, "o={o} t={t} bg={bg}");
+                }
+            }
+        }
         assert_eq!(blend_q15_channel(3, q15(0.0), 128), 128);
     }
 }
