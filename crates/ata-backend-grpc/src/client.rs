@@ -1,4 +1,6 @@
 use std::future::Future;
+use std::pin::Pin;
+use std::task::{Context, Poll};
 use std::time::Duration;
 
 use ata_backend_core::{
@@ -10,8 +12,72 @@ use hyper_util::client::legacy::connect::HttpConnector;
 use hyper_util::rt::{TokioExecutor, TokioTimer};
 use pb::policy_backend_client::PolicyBackendClient;
 
-/// The HTTP/2 transport under the generated client.
-type Transport = hyper_util::client::legacy::Client<HttpConnector, tonic::body::Body>;
+/// The plaintext HTTP/2 transport: hyper's pooled client directly.
+type PlainTransport = hyper_util::client::legacy::Client<HttpConnector, tonic::body::Body>;
+
+/// The transport under the generated client: hyper's pooled client for plaintext, a tonic
+/// channel (rustls over [`crate::net::Connector`]) for TLS.
+#[derive(Clone)]
+enum Transport {
+    Plain(PlainTransport),
+    Tls(tonic::transport::Channel),
+}
+
+type BoxError = Box<dyn std::error::Error + Send + Sync>;
+type Req = tonic::codegen::http::Request<tonic::body::Body>;
+type Resp = tonic::codegen::http::Response<tonic::body::Body>;
+
+impl tonic::codegen::Service<Req> for Transport {
+    type Response = Resp;
+    type Error = BoxError;
+    type Future = Pin<Box<dyn Future<Output = Result<Resp, BoxError>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), BoxError>> {
+        match self {
+            Self::Plain(c) => {
+                tonic::codegen::Service::<Req>::poll_ready(c, cx).map_err(BoxError::from)
+            }
+            Self::Tls(c) => {
+                tonic::codegen::Service::<Req>::poll_ready(c, cx).map_err(BoxError::from)
+            }
+        }
+    }
+
+    fn call(&mut self, request: Req) -> Self::Future {
+        match self {
+            Self::Plain(c) => {
+                let f = tonic::codegen::Service::call(c, request);
+                Box::pin(async move { Ok(f.await?.map(tonic::body::Body::new)) })
+            }
+            Self::Tls(c) => {
+                let f = tonic::codegen::Service::call(c, request);
+                Box::pin(async move { Ok(f.await?) })
+            }
+        }
+    }
+}
+
+/// TLS settings of the connection to a remote backend (`https://` / `grpc+tls://`).
+#[derive(Clone, Default, PartialEq, Eq)]
+pub struct BackendTls {
+    /// PEM CA bundle that signed the backend's certificate; `None`: the system's roots.
+    pub ca_pem: Option<Vec<u8>>,
+    /// PEM client certificate chain and private key, for a backend that requires mTLS.
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
+    /// Name checked against the backend's certificate; `None`: the URI's host.
+    pub domain: Option<String>,
+}
+
+impl std::fmt::Debug for BackendTls {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Never prints the private key.
+        f.debug_struct("BackendTls")
+            .field("ca", &self.ca_pem.is_some())
+            .field("client_identity", &self.identity.is_some())
+            .field("domain", &self.domain)
+            .finish()
+    }
+}
 
 use crate::convert::{
     actions_from_proto, attention_from_proto, context_to_proto, info_from_proto,
@@ -34,6 +100,9 @@ pub struct GrpcBackendOptions {
     pub backoff_max: Duration,
     /// Largest message sent or accepted, bytes.
     pub max_message_bytes: usize,
+    /// TLS settings, used when the target is `https://` (`None`: the system's roots, no
+    /// client certificate).
+    pub tls: Option<BackendTls>,
 }
 
 impl Default for GrpcBackendOptions {
@@ -46,6 +115,7 @@ impl Default for GrpcBackendOptions {
             backoff_initial: Duration::from_millis(10),
             backoff_max: Duration::from_millis(200),
             max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
+            tls: None,
         }
     }
 }
@@ -74,13 +144,24 @@ impl std::fmt::Debug for GrpcBackend {
 }
 
 impl GrpcBackend {
-    /// A backend at `target` (`http://host:port`, or `host:port`). Does not connect yet.
+    /// A backend at `target` (`http://host:port`, `https://host:port` for TLS, or
+    /// `host:port`). Does not connect yet.
     pub fn connect_lazy(target: &str, options: GrpcBackendOptions) -> Result<Self, BackendError> {
-        let uri =
-            if target.contains("://") { target.to_string() } else { format!("http://{target}") };
+        let uri = match target.strip_prefix("grpc+tls://") {
+            Some(rest) => format!("https://{rest}"),
+            None if target.contains("://") => target.to_string(),
+            None => format!("http://{target}"),
+        };
         let origin: tonic::transport::Uri = uri
             .parse()
             .map_err(|e| BackendError::Internal(format!("backend address {target:?}: {e}")))?;
+        if origin.scheme_str() == Some("https") {
+            let transport = Transport::Tls(tls_channel(&origin, &options)?);
+            let client = PolicyBackendClient::with_origin(transport, origin)
+                .max_decoding_message_size(options.max_message_bytes)
+                .max_encoding_message_size(options.max_message_bytes);
+            return Ok(Self { client, options, target: uri });
+        }
         // hyper's pooled HTTP/2 client directly (no tower buffer task between the caller and
         // the connection): reconnects on the next call after a connection is lost.
         let mut connector = HttpConnector::new();
@@ -98,7 +179,7 @@ impl GrpcBackend {
             .http2_keep_alive_interval(Duration::from_secs(30))
             .http2_keep_alive_while_idle(true)
             .build(connector);
-        let client = PolicyBackendClient::with_origin(transport, origin)
+        let client = PolicyBackendClient::with_origin(Transport::Plain(transport), origin)
             .max_decoding_message_size(options.max_message_bytes)
             .max_encoding_message_size(options.max_message_bytes);
         Ok(Self { client, options, target: uri })
@@ -150,6 +231,32 @@ impl GrpcBackend {
             });
         }
     }
+}
+
+/// A lazily connecting rustls channel to `origin` through [`crate::net::Connector`].
+fn tls_channel(
+    origin: &tonic::transport::Uri,
+    options: &GrpcBackendOptions,
+) -> Result<tonic::transport::Channel, BackendError> {
+    use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity};
+    let bad = |e: tonic::transport::Error| BackendError::Internal(format!("backend TLS: {e}"));
+    let settings = options.tls.clone().unwrap_or_default();
+    let mut tls = ClientTlsConfig::new();
+    tls = match &settings.ca_pem {
+        Some(ca) => tls.ca_certificate(Certificate::from_pem(ca)),
+        None => tls.with_native_roots(),
+    };
+    if let Some((cert, key)) = &settings.identity {
+        tls = tls.identity(Identity::from_pem(cert, key));
+    }
+    if let Some(domain) = &settings.domain {
+        tls = tls.domain_name(domain.clone());
+    }
+    let endpoint = Endpoint::from(origin.clone())
+        .connect_timeout(options.connect_timeout)
+        .tls_config(tls)
+        .map_err(bad)?;
+    Ok(crate::channel(endpoint))
 }
 
 #[async_trait::async_trait]

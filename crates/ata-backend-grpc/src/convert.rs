@@ -19,14 +19,19 @@ use image::{DynamicImage, ImageDecoder};
 pub struct DecodeLimits {
     /// Largest `width * height` accepted per frame.
     pub max_pixels: u64,
+    /// Most camera frames accepted per observation.
+    pub max_cameras: usize,
 }
 
 impl Default for DecodeLimits {
-    /// 16.7 Mpx (4096 × 4096).
+    /// 16.7 Mpx (4096 × 4096), 8 cameras.
     fn default() -> Self {
-        Self { max_pixels: 4096 * 4096 }
+        Self { max_pixels: 4096 * 4096, max_cameras: DEFAULT_MAX_CAMERAS }
     }
 }
+
+/// Default most camera frames per observation.
+pub const DEFAULT_MAX_CAMERAS: usize = 8;
 
 type Result<T> = std::result::Result<T, GuidanceError>;
 
@@ -39,6 +44,16 @@ fn err(field: impl Into<String>, reason: impl Into<String>) -> GuidanceError {
 pub fn observation_from_proto(obs: pb::Observation, limits: &DecodeLimits) -> Result<Observation> {
     if obs.cameras.is_empty() {
         return Err(err("cameras", "at least one camera frame is required"));
+    }
+    if obs.cameras.len() > limits.max_cameras {
+        return Err(err(
+            "cameras",
+            format!(
+                "{} camera frames exceed the limit of {} per observation",
+                obs.cameras.len(),
+                limits.max_cameras
+            ),
+        ));
     }
     let mut cameras: Vec<CameraInput> = Vec::with_capacity(obs.cameras.len());
     for (i, frame) in obs.cameras.into_iter().enumerate() {
@@ -425,7 +440,9 @@ mod tests {
     }
 
     fn field_of(obs: pb::Observation) -> String {
-        observation_from_proto(obs, &DecodeLimits { max_pixels: 100 }).unwrap_err().field
+        observation_from_proto(obs, &DecodeLimits { max_pixels: 100, max_cameras: 2 })
+            .unwrap_err()
+            .field
     }
 
     #[test]
@@ -441,6 +458,13 @@ mod tests {
         bad.encoding = pb::ImageEncoding::Jpeg as i32;
         assert_eq!(field_of(frame(bad)), "cameras[0].image.data");
         assert_eq!(field_of(pb::Observation::default()), "cameras");
+        let mut many = frame(raw(2, 3, 18));
+        for name in ["b", "c"] {
+            let mut f = many.cameras[0].clone();
+            f.name = name.into();
+            many.cameras.push(f);
+        }
+        assert_eq!(field_of(many), "cameras");
     }
 
     #[test]

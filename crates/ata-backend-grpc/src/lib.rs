@@ -14,7 +14,7 @@ pub mod net;
 mod server;
 mod status;
 
-pub use client::{GrpcBackend, GrpcBackendOptions};
+pub use client::{BackendTls, GrpcBackend, GrpcBackendOptions};
 pub use convert::DecodeLimits;
 pub use server::{BackendService, policy_backend_server, serve_backend};
 pub use status::{error_to_status, status_to_error};

@@ -124,8 +124,9 @@ pub struct Config {
     pub listen: SocketAddr,
     /// Prometheus `/metrics` HTTP listen address; empty or `off` disables it.
     pub metrics_listen: String,
-    /// `mock` (built-in), a remote PolicyBackend (`grpc://host:port` / `http://host:port`) or an
-    /// embedded ONNX policy (`onnx:PATH`).
+    /// `mock` (built-in), a remote PolicyBackend (`grpc://host:port` / `http://host:port`, or
+    /// over TLS `grpc+tls://host:port` / `https://host:port`) or an embedded ONNX policy
+    /// (`onnx:PATH`).
     pub backend: String,
     /// Deadline of each backend call, milliseconds.
     pub backend_timeout_ms: u64,
@@ -139,6 +140,26 @@ pub struct Config {
     pub max_pixels: u64,
     /// Largest gRPC message, bytes.
     pub max_message_bytes: usize,
+    /// Most camera frames per observation.
+    pub max_cameras: usize,
+    /// Most `Act` calls (unary or episode-stream steps) in flight at once; beyond it a call
+    /// is answered RESOURCE_EXHAUSTED at once, not queued.
+    pub max_in_flight: usize,
+    /// File holding the bearer token every controller call must carry
+    /// (`authorization: Bearer <token>`); unset: no auth. Health checks stay open.
+    pub auth_token_file: Option<PathBuf>,
+    /// PEM certificate chain of the gRPC server; with `tls_key`, serves TLS only.
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of `tls_cert`.
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA bundle: when set, clients must present a certificate it signed (mTLS).
+    pub tls_client_ca: Option<PathBuf>,
+    /// PEM CA bundle for a TLS backend (`grpc+tls://` / `https://`); unset: system roots.
+    pub backend_tls_ca: Option<PathBuf>,
+    /// PEM client certificate for a TLS backend that requires mTLS (with `backend_tls_key`).
+    pub backend_tls_cert: Option<PathBuf>,
+    /// PEM private key of `backend_tls_cert`.
+    pub backend_tls_key: Option<PathBuf>,
     /// How often the backend's health is checked, milliseconds.
     pub health_interval_ms: u64,
     /// Longest wait for in-flight calls at shutdown, seconds.
@@ -167,6 +188,15 @@ impl Default for Config {
             episode_idle_ttl_s: 600,
             max_pixels: 4096 * 4096,
             max_message_bytes: ata_backend_grpc::DEFAULT_MAX_MESSAGE_BYTES,
+            max_cameras: ata_backend_grpc::convert::DEFAULT_MAX_CAMERAS,
+            max_in_flight: 256,
+            auth_token_file: None,
+            tls_cert: None,
+            tls_key: None,
+            tls_client_ca: None,
+            backend_tls_ca: None,
+            backend_tls_cert: None,
+            backend_tls_key: None,
             health_interval_ms: 1000,
             shutdown_grace_s: 30,
             log_format: LogFormat::Text,
@@ -225,6 +255,33 @@ pub struct ServeArgs {
     /// Largest frame, width × height pixels.
     #[arg(long, env = "ATA_MAX_PIXELS")]
     pub max_pixels: Option<u64>,
+    /// Most camera frames per observation.
+    #[arg(long, env = "ATA_MAX_CAMERAS")]
+    pub max_cameras: Option<usize>,
+    /// Most Act calls in flight (beyond: RESOURCE_EXHAUSTED).
+    #[arg(long, env = "ATA_MAX_IN_FLIGHT")]
+    pub max_in_flight: Option<usize>,
+    /// File holding the bearer token controllers must send (`authorization: Bearer ...`).
+    #[arg(long, env = "ATA_AUTH_TOKEN_FILE")]
+    pub auth_token_file: Option<PathBuf>,
+    /// PEM certificate chain: serve TLS (needs `--tls-key`).
+    #[arg(long, env = "ATA_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of `--tls-cert`.
+    #[arg(long, env = "ATA_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA bundle: require client certificates signed by it (mTLS).
+    #[arg(long, env = "ATA_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// PEM CA bundle of a TLS backend (`grpc+tls://host:port`).
+    #[arg(long, env = "ATA_BACKEND_TLS_CA")]
+    pub backend_tls_ca: Option<PathBuf>,
+    /// PEM client certificate for a TLS backend (needs `--backend-tls-key`).
+    #[arg(long, env = "ATA_BACKEND_TLS_CERT")]
+    pub backend_tls_cert: Option<PathBuf>,
+    /// PEM private key of `--backend-tls-cert`.
+    #[arg(long, env = "ATA_BACKEND_TLS_KEY")]
+    pub backend_tls_key: Option<PathBuf>,
     /// Backend call deadline, milliseconds.
     #[arg(long, env = "ATA_BACKEND_TIMEOUT_MS")]
     pub backend_timeout_ms: Option<u64>,
@@ -263,7 +320,11 @@ impl Config {
             episode_idle_ttl_s => episode_idle_ttl_s, max_pixels => max_pixels,
             backend_timeout_ms => backend_timeout_ms, backend_retries => backend_retries,
             log_format => log_format, log => log_filter, fail_mode => guidance.fail_mode,
-            probe_budget_ms => guidance.probe_budget_ms, guide_cameras => guidance.cameras);
+            probe_budget_ms => guidance.probe_budget_ms, guide_cameras => guidance.cameras,
+            max_cameras => max_cameras, max_in_flight => max_in_flight,
+            auth_token_file => auth_token_file, tls_cert => tls_cert, tls_key => tls_key,
+            tls_client_ca => tls_client_ca, backend_tls_ca => backend_tls_ca,
+            backend_tls_cert => backend_tls_cert, backend_tls_key => backend_tls_key);
         if args.attention_freq.is_some() {
             c.guidance.attention_freq = args.attention_freq.clone();
         }
@@ -307,6 +368,25 @@ impl Config {
         if self.max_pixels == 0 {
             bail!("max_pixels: must be > 0");
         }
+        if self.max_cameras == 0 {
+            bail!("max_cameras: must be > 0");
+        }
+        if self.max_in_flight == 0 {
+            bail!("max_in_flight: must be > 0");
+        }
+        match (&self.tls_cert, &self.tls_key) {
+            (Some(_), None) => bail!("tls_key: required with tls_cert"),
+            (None, Some(_)) => bail!("tls_cert: required with tls_key"),
+            _ => {}
+        }
+        match (&self.backend_tls_cert, &self.backend_tls_key) {
+            (Some(_), None) => bail!("backend_tls_key: required with backend_tls_cert"),
+            (None, Some(_)) => bail!("backend_tls_cert: required with backend_tls_key"),
+            _ => {}
+        }
+        if self.tls_client_ca.is_some() && self.tls_cert.is_none() {
+            bail!("tls_client_ca: needs tls_cert and tls_key (mTLS runs over TLS)");
+        }
         if self.backend_timeout_ms == 0 {
             bail!("backend_timeout_ms: must be > 0");
         }
@@ -321,6 +401,25 @@ impl Config {
             "" | "off" | "none" => Ok(None),
             a => Ok(Some(a.parse().with_context(|| format!("metrics_listen: bad address {a:?}"))?)),
         }
+    }
+
+    /// The bearer token from `auth_token_file` (surrounding whitespace trimmed), or `None`
+    /// when auth is off. Errors never contain the token.
+    pub fn auth_token(&self) -> anyhow::Result<Option<String>> {
+        let Some(path) = &self.auth_token_file else { return Ok(None) };
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("auth_token_file: reading {}", path.display()))?;
+        let token = text.trim();
+        if token.is_empty() {
+            bail!("auth_token_file: {} is empty", path.display());
+        }
+        if !token.bytes().all(|b| b.is_ascii_graphic()) {
+            bail!(
+                "auth_token_file: {} must hold one token of visible ASCII characters",
+                path.display()
+            );
+        }
+        Ok(Some(token.to_string()))
     }
 
     /// Server-only guidance settings.
@@ -362,7 +461,8 @@ pub enum BackendSpec {
 }
 
 impl BackendSpec {
-    /// Parses `mock`, `grpc://host:port`, `http://host:port`, `onnx:PATH`.
+    /// Parses `mock`, `grpc://host:port`, `http://host:port`, `grpc+tls://host:port`,
+    /// `https://host:port`, `onnx:PATH`.
     pub fn parse(text: &str) -> anyhow::Result<Self> {
         let t = text.trim();
         if t == "mock" {
@@ -371,7 +471,10 @@ impl BackendSpec {
         if let Some(rest) = t.strip_prefix("grpc://") {
             return Ok(Self::Grpc(format!("http://{rest}")));
         }
-        if t.starts_with("http://") {
+        if let Some(rest) = t.strip_prefix("grpc+tls://") {
+            return Ok(Self::Grpc(format!("https://{rest}")));
+        }
+        if t.starts_with("http://") || t.starts_with("https://") {
             return Ok(Self::Grpc(t.to_string()));
         }
         if let Some(path) = t.strip_prefix("onnx:") {
@@ -380,7 +483,10 @@ impl BackendSpec {
             }
             return Ok(Self::Onnx(PathBuf::from(path)));
         }
-        bail!("backend: must be `mock`, `grpc://host:port` or `onnx:PATH`, got {t:?}")
+        bail!(
+            "backend: must be `mock`, `grpc://host:port`, `grpc+tls://host:port` or `onnx:PATH`, \
+             got {t:?}"
+        )
     }
 }
 
@@ -425,6 +531,14 @@ mod tests {
             BackendSpec::parse("grpc://h:1").unwrap(),
             BackendSpec::Grpc("http://h:1".into())
         );
+        assert_eq!(
+            BackendSpec::parse("grpc+tls://h:1").unwrap(),
+            BackendSpec::Grpc("https://h:1".into())
+        );
+        c = Config { tls_cert: Some("c.pem".into()), ..Config::default() };
+        assert!(c.validate().unwrap_err().to_string().contains("tls_key"));
+        c = Config { max_cameras: 0, ..Config::default() };
+        assert!(c.validate().is_err());
         assert!(Config::default().validate().is_ok());
     }
 }

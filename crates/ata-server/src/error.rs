@@ -33,6 +33,9 @@ pub enum ServeError {
     /// The backend failed.
     #[error("{0}")]
     Backend(#[from] BackendError),
+    /// The call carries no bearer token, or a wrong one (the message never holds the token).
+    #[error("unauthenticated: {0}")]
+    Unauthenticated(String),
     /// A bug or a malformed backend answer.
     #[error("internal: {0}")]
     Internal(String),
@@ -60,6 +63,7 @@ impl ServeError {
             Self::FailedPrecondition(_) => Code::FailedPrecondition,
             Self::DeadlineExceeded(_) => Code::DeadlineExceeded,
             Self::Unavailable(_) => Code::Unavailable,
+            Self::Unauthenticated(_) => Code::Unauthenticated,
             Self::Internal(_) => Code::Internal,
             Self::Backend(b) => match b {
                 BackendError::Unavailable(_) => Code::Unavailable,

@@ -4,6 +4,7 @@
 //! [`start`] to embed the server (tests, benchmarks).
 
 mod app;
+pub mod auth;
 pub mod config;
 pub mod error;
 pub mod guidance;

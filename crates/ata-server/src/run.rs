@@ -17,6 +17,7 @@ use tokio::task::JoinHandle;
 use tonic_health::ServingStatus;
 
 use crate::app::{App, HEALTH_SERVICES};
+use crate::auth::BearerAuth;
 use crate::config::{BackendSpec, Config, LogFormat, ServeArgs};
 use crate::metrics::{Metrics, serve_metrics};
 use crate::pipeline::Pipeline;
@@ -76,6 +77,7 @@ pub fn backend_from_config(config: &Config) -> anyhow::Result<Arc<dyn Backend>> 
                 timeout: Duration::from_millis(config.backend_timeout_ms),
                 retries: config.backend_retries,
                 max_message_bytes: config.max_message_bytes,
+                tls: backend_tls(config)?,
                 ..GrpcBackendOptions::default()
             };
             Arc::new(GrpcBackend::connect_lazy(&uri, options)?)
@@ -103,6 +105,21 @@ pub fn backend_from_config(config: &Config) -> anyhow::Result<Arc<dyn Backend>> 
 /// Binds `config.listen` (port 0 picks a free one) and starts serving with `backend`.
 pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<RunningServer> {
     config.validate()?;
+    let auth = match config.auth_token()? {
+        Some(token) => BearerAuth::new(&token),
+        None => BearerAuth::off(),
+    };
+    let tls = server_tls(&config)?;
+    if !config.listen.ip().is_loopback() && (!auth.is_on() || tls.is_none()) {
+        tracing::warn!(
+            listen = %config.listen,
+            auth = auth.is_on(),
+            tls = tls.is_some(),
+            "listening on a non-loopback address without both a bearer token \
+             (auth_token_file) and TLS (tls_cert/tls_key): anyone on the network can reach \
+             the robot's policy"
+        );
+    }
     let listener = ata_backend_grpc::net::bind(config.listen)
         .with_context(|| format!("binding listen address {}", config.listen))?;
     let addr = listener.local_addr()?;
@@ -122,7 +139,8 @@ pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<
         health_reporter.set_service_status(name, ServingStatus::NotServing).await;
     }
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
-    let limits = DecodeLimits { max_pixels: config.max_pixels };
+    let limits = DecodeLimits { max_pixels: config.max_pixels, max_cameras: config.max_cameras };
+    let max_in_flight = config.max_in_flight;
     let pipeline = Pipeline::new(backend, limits, Arc::clone(&metrics));
     let grace = Duration::from_secs(config.shutdown_grace_s);
     let max_message = config.max_message_bytes;
@@ -151,14 +169,20 @@ pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<
         .register_encoded_file_descriptor_set(ata_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
-    let service = AtaServiceServer::new(AtaServiceImpl::new(Arc::clone(&app)))
+    let service = AtaServiceServer::new(AtaServiceImpl::new(Arc::clone(&app), max_in_flight))
         .max_decoding_message_size(max_message)
         .max_encoding_message_size(max_message);
-    let router = server_builder()
+    use tonic::service::interceptor::InterceptedService;
+    let mut builder = server_builder();
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls).context("TLS configuration")?;
+    }
+    // Health stays open (probes carry no token); everything else needs the token when set.
+    let router = builder
         .add_service(health_service)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
-        .add_service(service);
+        .add_service(InterceptedService::new(reflection_v1, auth.clone()))
+        .add_service(InterceptedService::new(reflection_v1alpha, auth.clone()))
+        .add_service(InterceptedService::new(service, auth));
     let rx = shutdown_rx.clone();
     let task = tokio::spawn(async move {
         let serve = router.serve_with_incoming_shutdown(
@@ -177,6 +201,40 @@ pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<
     });
     tracing::info!(%addr, metrics = ?metrics_addr, "ata middleware listening");
     Ok(RunningServer { addr, metrics_addr, shutdown: shutdown_tx, task })
+}
+
+fn read_pem(path: &std::path::Path, key: &str) -> anyhow::Result<Vec<u8>> {
+    std::fs::read(path).with_context(|| format!("{key}: reading {}", path.display()))
+}
+
+/// The TLS settings for a remote backend, or `None` when none are configured.
+fn backend_tls(config: &Config) -> anyhow::Result<Option<ata_backend_grpc::BackendTls>> {
+    let ca = match &config.backend_tls_ca {
+        Some(p) => Some(read_pem(p, "backend_tls_ca")?),
+        None => None,
+    };
+    let identity = match (&config.backend_tls_cert, &config.backend_tls_key) {
+        (Some(c), Some(k)) => {
+            Some((read_pem(c, "backend_tls_cert")?, read_pem(k, "backend_tls_key")?))
+        }
+        _ => None,
+    };
+    if ca.is_none() && identity.is_none() {
+        return Ok(None);
+    }
+    Ok(Some(ata_backend_grpc::BackendTls { ca_pem: ca, identity, domain: None }))
+}
+
+/// The server TLS settings of `config`, or `None` for plaintext.
+fn server_tls(config: &Config) -> anyhow::Result<Option<tonic::transport::ServerTlsConfig>> {
+    use tonic::transport::{Certificate, Identity, ServerTlsConfig};
+    let (Some(cert), Some(key)) = (&config.tls_cert, &config.tls_key) else { return Ok(None) };
+    let identity = Identity::from_pem(read_pem(cert, "tls_cert")?, read_pem(key, "tls_key")?);
+    let mut tls = ServerTlsConfig::new().identity(identity);
+    if let Some(ca) = &config.tls_client_ca {
+        tls = tls.client_ca_root(Certificate::from_pem(read_pem(ca, "tls_client_ca")?));
+    }
+    Ok(Some(tls))
 }
 
 /// Sets up tracing: `RUST_LOG` (or `filter`) and text or JSON lines on stderr. A second call

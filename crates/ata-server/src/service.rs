@@ -7,7 +7,7 @@ use ata_proto::v1 as pb;
 use pb::ata_service_server::AtaService;
 use pb::episode_request::Kind as In;
 use pb::episode_response::Kind as Out;
-use tokio::sync::mpsc;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
@@ -20,11 +20,24 @@ use crate::session::Session;
 #[derive(Clone)]
 pub struct AtaServiceImpl {
     app: Arc<App>,
+    in_flight: Arc<Semaphore>,
+    max_in_flight: usize,
 }
 
 impl AtaServiceImpl {
-    pub(crate) fn new(app: Arc<App>) -> Self {
-        Self { app }
+    pub(crate) fn new(app: Arc<App>, max_in_flight: usize) -> Self {
+        let max_in_flight = max_in_flight.clamp(1, Semaphore::MAX_PERMITS);
+        Self { app, in_flight: Arc::new(Semaphore::new(max_in_flight)), max_in_flight }
+    }
+
+    /// A slot for one `Act`, or RESOURCE_EXHAUSTED at once when `max_in_flight` are running.
+    fn admit(&self) -> Result<OwnedSemaphorePermit, ServeError> {
+        Arc::clone(&self.in_flight).try_acquire_owned().map_err(|_| {
+            ServeError::ResourceExhausted(format!(
+                "max_in_flight: {} Act calls already in flight; retry later",
+                self.max_in_flight
+            ))
+        })
     }
 
     fn finish<T>(
@@ -73,7 +86,10 @@ impl AtaService for AtaServiceImpl {
         let r = request.into_inner();
         let span = tracing::info_span!("act", episode = %r.episode_id, step = ?r.step);
         let start = Instant::now();
-        let result = self.app.act(r, None).instrument(span.clone()).await;
+        let result = match self.admit() {
+            Ok(_permit) => self.app.act(r, None).instrument(span.clone()).await,
+            Err(e) => Err(e),
+        };
         span.in_scope(|| {
             tracing::debug!(
                 ok = result.is_ok(),
@@ -211,7 +227,10 @@ impl AtaServiceImpl {
                     }
                 }
             }
-            let result = self.app.act(step, session.as_ref()).await;
+            let result = match self.admit() {
+                Ok(_permit) => self.app.act(step, session.as_ref()).await,
+                Err(e) => Err(e),
+            };
             let reply = match result {
                 Ok(r) => {
                     self.app.metrics.request("Episode.act", tonic::Code::Ok);
