@@ -17,6 +17,9 @@ type PlainTransport = hyper_util::client::legacy::Client<HttpConnector, tonic::b
 
 /// The transport under the generated client: hyper's pooled client for plaintext, a tonic
 /// channel (rustls over [`crate::net::Connector`]) for TLS.
+// The plaintext client is the hot path and was this size before; boxing it would add an
+// indirection per call for no gain.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone)]
 enum Transport {
     Plain(PlainTransport),

@@ -520,6 +520,22 @@ mod tests {
     }
 
     #[test]
+    fn auth_token_is_read_from_its_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("token");
+        assert_eq!(Config::default().auth_token().unwrap(), None);
+        let c = Config { auth_token_file: Some(path.clone()), ..Config::default() };
+        assert!(c.auth_token().unwrap_err().to_string().contains("auth_token_file"));
+        std::fs::write(&path, "  \n").unwrap();
+        assert!(c.auth_token().unwrap_err().to_string().contains("empty"));
+        std::fs::write(&path, "two words\n").unwrap();
+        let e = c.auth_token().unwrap_err().to_string();
+        assert!(!e.contains("two words"), "{e}");
+        std::fs::write(&path, "s3cret\n").unwrap();
+        assert_eq!(c.auth_token().unwrap().as_deref(), Some("s3cret"));
+    }
+
+    #[test]
     fn bad_config_is_an_error() {
         assert!(Config::from_toml("nope = 1").is_err());
         let mut c = Config::default();

@@ -85,6 +85,9 @@ impl Metrics {
         let episodes_evicted =
             IntCounter::new("ata_episodes_evicted_total", "Episodes closed by the idle TTL")?;
         let backend_up = IntGauge::new("ata_backend_up", "1 while the backend answers Info")?;
+        // process_resident_memory_bytes, CPU seconds, open fds: what soak tests watch.
+        #[cfg(target_os = "linux")]
+        registry.register(Box::new(prometheus::process_collector::ProcessCollector::for_self()))?;
         registry.register(Box::new(requests.clone()))?;
         registry.register(Box::new(stages.clone()))?;
         registry.register(Box::new(steps.clone()))?;
