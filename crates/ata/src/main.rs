@@ -26,7 +26,7 @@ enum Command {
     #[command(subcommand)]
     Mask(mask::MaskCommand),
     /// Run the inference middleware (gRPC) in front of a policy backend.
-    Serve(ata_server::ServeArgs),
+    Serve(Box<ata_server::ServeArgs>),
     /// Serve the deterministic mock policy as a standalone ata.v1.PolicyBackend.
     MockBackend(ata_server::MockBackendArgs),
 }
@@ -35,7 +35,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Command::Mask(cmd) => mask::run(cmd),
-        Command::Serve(args) => exit_code(ata_server::serve(args)),
+        Command::Serve(args) => exit_code(ata_server::serve(*args)),
         Command::MockBackend(args) => exit_code(ata_server::mock_backend(args)),
     }
 }
