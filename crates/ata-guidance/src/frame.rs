@@ -137,22 +137,6 @@ impl Mask {
     pub fn at(&self, row: u32, col: u32) -> f32 {
         self.values[row as usize * self.width as usize + col as usize]
     }
-
-    /// Element-wise product with another mask of the same size (both strategies on one frame,
-    /// when a caller wants a single combined mask for display).
-    pub fn multiply(&self, other: &Mask) -> Result<Mask, GuidanceError> {
-        if (self.width, self.height) != (other.width, other.height) {
-            return Err(GuidanceError::new(
-                "mask",
-                format!(
-                    "size {}x{} does not match {}x{}",
-                    other.width, other.height, self.width, self.height
-                ),
-            ));
-        }
-        let values = self.values.iter().zip(&other.values).map(|(a, b)| a * b).collect();
-        Ok(Mask::from_trusted(self.width, self.height, values))
-    }
 }
 
 /// What a mask function produced: a mask, or the reason guidance does not apply to this input.

@@ -196,14 +196,7 @@ impl App {
         r: &pb::StartEpisodeRequest,
     ) -> Result<Arc<Session>, ServeError> {
         let (info, default) = self.current()?;
-        let guidance = match &r.overrides {
-            Some(o) => Arc::new(
-                default
-                    .with(&Overrides::from(o), &info)
-                    .map_err(|e| ServeError::from_field(e, "overrides"))?,
-            ),
-            None => default,
-        };
+        let guidance = with_overrides(default, r.overrides.as_ref(), &info)?;
         let session = self.sessions.start(guidance)?;
         self.metrics.episodes_open.set(self.sessions.len() as i64);
         tracing::info!(episode = %session.id, "episode started");
@@ -245,14 +238,7 @@ impl App {
                 let step = r.step.ok_or_else(|| {
                     ServeError::invalid("step", "is required in stateless mode (empty episode_id)")
                 })?;
-                let guidance = match &r.overrides {
-                    Some(o) => Arc::new(
-                        default
-                            .with(&Overrides::from(o), &info)
-                            .map_err(|e| ServeError::from_field(e, "overrides"))?,
-                    ),
-                    None => default,
-                };
+                let guidance = with_overrides(default, r.overrides.as_ref(), &info)?;
                 let context = CallContext { episode_id: String::new(), step };
                 self.pipeline.run(&info, &guidance, context, observation).await
             }
@@ -280,5 +266,21 @@ impl App {
             guidance: Some(report.to_proto()),
             episode_id: session.map(|s| s.id.clone()).unwrap_or_default(),
         })
+    }
+}
+
+/// The default guidance with a request's overrides applied (errors name `overrides.<field>`).
+fn with_overrides(
+    default: Arc<Guidance>,
+    overrides: Option<&pb::GuidanceOverrides>,
+    info: &BackendInfo,
+) -> Result<Arc<Guidance>, ServeError> {
+    match overrides {
+        Some(o) => Ok(Arc::new(
+            default
+                .with(&Overrides::from(o), info)
+                .map_err(|e| ServeError::from_field(e, "overrides"))?,
+        )),
+        None => Ok(default),
     }
 }
