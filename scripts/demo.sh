@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The main job on the embedded default: builds `ata`, applies attention and action guidance to
-# the shipped example frame (examples/ -> out/demo/), then serves the embedded ONNX policy
-# (crates/ata-backend-onnx/testdata/tiny_vla.onnx) with `ata serve` and drives one guided
-# episode through it with the Python controller client.
+# the shipped example frame (examples/ -> out/demo/), then runs the quick closed-loop
+# evaluation (scripts/eval-quick.sh): `ata serve` with the shipped ONNX policy, baseline vs ATA
+# on MuJoCo episodes, the table and the pictures under out/eval/quick/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -39,18 +39,7 @@ strip.save(f"{out}/strip.png")
 print(f"wrote {out}/strip.png (frame | attention-guided | action-guided)")
 PY
 
-model=crates/ata-backend-onnx/testdata/tiny_vla.onnx
-log="$out/serve.log"
-"$ata" serve --backend "onnx:$model" --preset none --listen 127.0.0.1:0 --metrics-listen off \
-  > "$out/serve.out" 2> "$log" &
-server=$!
-trap 'kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true' EXIT
-for _ in $(seq 1 100); do
-  grep -q '^listening on ' "$out/serve.out" 2>/dev/null && break
-  kill -0 "$server" 2>/dev/null || { echo "ata serve exited:" >&2; cat "$log" >&2; exit 1; }
-  sleep 0.1
-done
-address=$(sed -n 's/^listening on //p' "$out/serve.out")
-[ -n "$address" ] || { echo "ata serve did not start:" >&2; cat "$log" >&2; exit 1; }
-echo "ata serve (embedded ONNX policy $model) on $address"
-.venv/bin/python examples/run_episode.py --address "$address" --steps 12
+# The closed loop: `ata serve` with the shipped MuJoCo policy (clients/sim/models/vla.onnx,
+# embedded ONNX Runtime), baseline vs ATA on a few episodes; prints the table and where the
+# pictures are.
+scripts/eval-quick.sh

@@ -28,4 +28,27 @@ if [ "$with_torch" = 1 ]; then
 else
   "${pip[@]}" -e 'clients/python[test]'
 fi
+# ata-sim (clients/sim): MuJoCo renders offscreen on the CPU through EGL + Mesa; install the
+# Debian libraries only if an EGL context cannot be made.
+"${pip[@]}" -e 'clients/sim[test]'
+egl_probe() { MUJOCO_GL=egl .venv/bin/python -c 'import mujoco; mujoco.GLContext(8, 8).free()' >/dev/null 2>&1; }
+if ! egl_probe; then
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && apt-get install -y -qq libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri >/dev/null
+  fi
+  egl_probe || echo "warning: no EGL offscreen rendering; ata-sim needs the Debian packages libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri" >&2
+fi
+# openpi compatibility test (tests/openpi): the PyPI openpi-client pins numpy<2, so it gets its
+# own virtual environment beside .venv.
+if [ ! -x .venv-openpi/bin/python ]; then
+  python3 -m venv .venv-openpi
+fi
+.venv-openpi/bin/python -m pip install --quiet --disable-pip-version-check -r tests/openpi/requirements.txt
+# Live view browser test (tests/live_view/test_browser.py): headless Chromium from Debian.
+if ! command -v chromium >/dev/null; then
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+  fi
+  command -v chromium >/dev/null || echo "warning: chromium not installed; tests/live_view/test_browser.py needs Debian's chromium package" >&2
+fi
 echo "setup: ok (.venv ready$([ "$with_torch" = 1 ] && echo ', with torch'))"

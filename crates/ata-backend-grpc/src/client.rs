@@ -204,21 +204,35 @@ impl GrpcBackend {
         F: Fn(PolicyBackendClient<Transport>, tonic::Request<Req>) -> Fut,
         Fut: Future<Output = Result<tonic::Response<Resp>, tonic::Status>>,
     {
-        let timeout = self.options.timeout;
         let mut attempt = 0u32;
         loop {
+            // The caller's remaining time (crate::deadline) caps each attempt's deadline.
+            let left = crate::deadline::remaining();
+            let (timeout, capped) = match left {
+                Some(left) if left < self.options.timeout => (left, true),
+                _ => (self.options.timeout, false),
+            };
+            if timeout.is_zero() {
+                return Err(BackendError::DeadlineExceeded(format!(
+                    "{method} at {}: the caller's deadline passed before attempt {}",
+                    self.target,
+                    attempt + 1
+                )));
+            }
             let mut request = tonic::Request::new(message.clone());
             request.set_timeout(timeout);
             let error = match tokio::time::timeout(timeout, f(self.client.clone(), request)).await {
                 Ok(Ok(response)) => return Ok(response.into_inner()),
                 Ok(Err(status)) => status_to_error(&status),
                 Err(_) => BackendError::DeadlineExceeded(format!(
-                    "{method} at {}: no answer within {timeout:?}",
-                    self.target
+                    "{method} at {}: no answer within {timeout:?}{}",
+                    self.target,
+                    if capped { " (the caller's remaining deadline)" } else { "" }
                 )),
             };
-            if error.is_retryable() && attempt < self.options.retries {
-                let wait = self.options.backoff(attempt);
+            let wait = self.options.backoff(attempt);
+            let time_for_retry = crate::deadline::remaining().is_none_or(|left| left > wait);
+            if error.is_retryable() && attempt < self.options.retries && time_for_retry {
                 tracing::debug!(method, attempt, ?wait, %error, "retrying backend call");
                 tokio::time::sleep(wait).await;
                 attempt += 1;

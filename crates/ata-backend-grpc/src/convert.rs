@@ -101,6 +101,40 @@ fn check_pixels(width: u32, height: u32, limits: &DecodeLimits) -> Result<()> {
     Ok(())
 }
 
+/// Checks a decoded observation against the backend's cameras: every frame names a known
+/// camera, has the size the backend expects, and every required camera is present. Error
+/// fields are relative to the observation (`cameras[1].name`, `cameras[0].image`, `cameras`).
+/// The middleware runs this right after [`observation_from_proto`].
+pub fn check_observation(obs: &Observation, info: &BackendInfo) -> Result<()> {
+    for (i, cam) in obs.cameras.iter().enumerate() {
+        let Some(spec) = info.camera(&cam.name) else {
+            let known: Vec<_> = info.cameras.iter().map(|c| c.name.as_str()).collect();
+            return Err(err(
+                format!("cameras[{i}].name"),
+                format!("unknown camera {:?}; the backend has: {}", cam.name, known.join(", ")),
+            ));
+        };
+        let (w, h) = (cam.image.width(), cam.image.height());
+        if (spec.width != 0 && spec.width != w) || (spec.height != 0 && spec.height != h) {
+            return Err(err(
+                format!("cameras[{i}].image"),
+                format!(
+                    "frame is {w}x{h} but the backend expects {}x{} for camera {:?}",
+                    spec.width, spec.height, cam.name
+                ),
+            ));
+        }
+    }
+    if let Some(missing) = info.cameras.iter().find(|c| c.required && obs.camera(&c.name).is_none())
+    {
+        return Err(err(
+            "cameras",
+            format!("camera {:?} is required by the backend", missing.name),
+        ));
+    }
+    Ok(())
+}
+
 /// Decodes one wire image (raw RGB8, JPEG or PNG) into RGB8. Error fields are relative to the
 /// image (`width`, `data`, `encoding`).
 pub fn image_from_proto(image: pb::Image, limits: &DecodeLimits) -> Result<RgbImage> {

@@ -10,6 +10,7 @@
 
 mod client;
 pub mod convert;
+pub mod deadline;
 pub mod net;
 mod server;
 mod status;

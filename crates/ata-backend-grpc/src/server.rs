@@ -1,5 +1,6 @@
 use std::future::Future;
 use std::sync::Arc;
+use std::time::Instant;
 
 use ata_backend_core::{AttentionRequest, Backend, PredictRequest};
 use ata_proto::v1 as pb;
@@ -11,7 +12,7 @@ use crate::convert::{
     DecodeLimits, actions_to_proto, attention_to_proto, context_from_proto, info_to_proto,
     observation_from_proto,
 };
-use crate::{DEFAULT_MAX_MESSAGE_BYTES, error_to_status, server_builder};
+use crate::{DEFAULT_MAX_MESSAGE_BYTES, deadline, error_to_status, server_builder};
 
 /// Serves any [`Backend`] as `ata.v1.PolicyBackend`. Incoming observations are validated like
 /// the middleware's (JPEG/PNG accepted too).
@@ -36,6 +37,13 @@ impl BackendService {
     }
 }
 
+/// When the caller's `grpc-timeout` runs out: the served backend sees it as
+/// [`deadline::current`] (so a backend that calls further services can pass it on).
+fn request_deadline<T>(request: &Request<T>) -> Option<Instant> {
+    let value = request.metadata().get("grpc-timeout")?.to_str().ok()?;
+    Some(Instant::now() + deadline::parse_grpc_timeout(value)?)
+}
+
 #[tonic::async_trait]
 impl PolicyBackend for BackendService {
     async fn info(
@@ -50,14 +58,13 @@ impl PolicyBackend for BackendService {
         &self,
         request: Request<pb::PredictRequest>,
     ) -> Result<Response<pb::PredictResponse>, Status> {
+        let deadline = request_deadline(&request);
         let r = request.into_inner();
         let observation = self.observation(r.observation)?;
         let context = context_from_proto(r.context);
-        let actions = self
-            .backend
-            .predict(PredictRequest { observation: &observation, context: &context })
-            .await
-            .map_err(|e| error_to_status(&e))?;
+        let call =
+            self.backend.predict(PredictRequest { observation: &observation, context: &context });
+        let actions = deadline::scope(deadline, call).await.map_err(|e| error_to_status(&e))?;
         Ok(Response::new(pb::PredictResponse { actions: Some(actions_to_proto(&actions)) }))
     }
 
@@ -65,20 +72,18 @@ impl PolicyBackend for BackendService {
         &self,
         request: Request<pb::AttentionRequest>,
     ) -> Result<Response<pb::AttentionResponse>, Status> {
+        let deadline = request_deadline(&request);
         let r = request.into_inner();
         let observation = self.observation(r.observation)?;
         let context = context_from_proto(r.context);
-        let grids = self
-            .backend
-            .attention(AttentionRequest {
-                observation: &observation,
-                layer: r.layer,
-                cameras: &r.cameras,
-                per_head: r.per_head,
-                context: &context,
-            })
-            .await
-            .map_err(|e| error_to_status(&e))?;
+        let call = self.backend.attention(AttentionRequest {
+            observation: &observation,
+            layer: r.layer,
+            cameras: &r.cameras,
+            per_head: r.per_head,
+            context: &context,
+        });
+        let grids = deadline::scope(deadline, call).await.map_err(|e| error_to_status(&e))?;
         Ok(Response::new(pb::AttentionResponse {
             cameras: grids.iter().map(attention_to_proto).collect(),
         }))

@@ -18,6 +18,10 @@ pub fn status_to_error(status: &Status) -> BackendError {
         // A connection torn down mid-call surfaces as UNKNOWN/CANCELLED with a transport
         // message; it is an outage, not a model error.
         Code::Unknown | Code::Cancelled if is_transport(&msg) => BackendError::Unavailable(msg),
+        // tonic answers a call that ran past its grpc-timeout with CANCELLED "Timeout expired".
+        Code::Cancelled if msg.eq_ignore_ascii_case("timeout expired") => {
+            BackendError::DeadlineExceeded(format!("backend: {msg}"))
+        }
         other => BackendError::Internal(format!("{other:?}: {msg}")),
     }
 }
@@ -62,5 +66,7 @@ mod tests {
         let t = Status::unknown("transport error: connection reset");
         assert!(status_to_error(&t).is_retryable());
         assert!(!status_to_error(&Status::internal("x")).is_retryable());
+        let expired = status_to_error(&Status::cancelled("Timeout expired"));
+        assert!(matches!(expired, BackendError::DeadlineExceeded(_)), "{expired:?}");
     }
 }

@@ -8,7 +8,7 @@ use std::hint::black_box;
 use ata_guidance::{
     ActionCone, AttentionGrid, AttentionMasker, CameraPose, DEFAULT_BACKGROUND, EefPose,
     ImageTransform, Intrinsics, MaskOutcome, Orientation, PinholeCamera, RgbFrame, action_guide,
-    action_mask, blend,
+    action_guide_into, action_mask, blend,
 };
 use criterion::{Criterion, criterion_group, criterion_main};
 
@@ -49,6 +49,14 @@ fn bench(c: &mut Criterion) {
     for (w, h) in [(224u32, 224u32), (640, 480)] {
         let src = frame(w, h);
         group.bench_function(format!("copy_{w}x{h}"), |b| b.iter(|| black_box(src.clone())));
+        // The floor of the `_into` variants: copying the frame into a reused buffer.
+        let mut out = src.as_bytes().to_vec();
+        group.bench_function(format!("copy_into_{w}x{h}"), |b| {
+            b.iter(|| {
+                out.copy_from_slice(black_box(src.as_bytes()));
+                black_box(&out);
+            })
+        });
 
         let g = grid();
         let mut masker = AttentionMasker::new();
@@ -57,6 +65,12 @@ fn bench(c: &mut Criterion) {
                 let mut out = src.clone();
                 let mask = masker.guide(black_box(&g), &mut out, DEFAULT_BACKGROUND);
                 black_box((out, mask))
+            })
+        });
+        group.bench_function(format!("attention_into_{w}x{h}"), |b| {
+            b.iter(|| {
+                let outcome = masker.guide_into(black_box(&g), &src, DEFAULT_BACKGROUND, &mut out);
+                let _ = black_box((&out, outcome));
             })
         });
 
@@ -70,6 +84,19 @@ fn bench(c: &mut Criterion) {
                 let outcome =
                     action_guide(black_box(&pose), &cone, &camera, &mut out, DEFAULT_BACKGROUND);
                 black_box((out, outcome))
+            })
+        });
+        group.bench_function(format!("action_into_{w}x{h}"), |b| {
+            b.iter(|| {
+                let outcome = action_guide_into(
+                    black_box(&pose),
+                    &cone,
+                    &camera,
+                    &src,
+                    DEFAULT_BACKGROUND,
+                    &mut out,
+                );
+                let _ = black_box((&out, outcome));
             })
         });
     }

@@ -1,12 +1,12 @@
 use nalgebra::Vector3;
 
-use crate::blend::RowBlender;
 use crate::error::require_finite;
 use crate::frame::check_size;
 use crate::kernels;
 use crate::{
     EefPose, GuidanceError, GuideOutcome, Mask, MaskOutcome, NotApplicable, PinholeCamera, RgbFrame,
 };
+use multiversion::multiversion;
 
 /// Projected directions shorter than this many pixels are degenerate.
 const MIN_DIRECTION_PX: f64 = 1e-6;
@@ -131,8 +131,9 @@ pub fn action_mask(
 }
 
 /// Action guidance in one pass, the fast path: blends `frame` row by row as the cone is
-/// rasterised, without materialising the f32 mask. Same result as [`action_mask`] followed by
-/// [`crate::blend`].
+/// rasterised, without materialising the f32 mask. Only the columns of each row that can lie
+/// inside the cone are computed; the rest is set to `bg`. Within one level per channel of
+/// [`action_mask`] followed by [`crate::blend`] (both are within 0.5 + 0.03 of the exact blend).
 pub fn action_guide(
     pose: &EefPose,
     cone: &ActionCone,
@@ -145,14 +146,189 @@ pub fn action_guide(
         Ok(p) => p,
         Err(reason) => return Ok(GuideOutcome::NotApplicable(reason)),
     };
-    let raster = ConeRaster::new(&projection, cone.alpha_deg, width);
-    let mut mask_row = vec![0.0f32; width as usize];
-    let mut blender = RowBlender::new(width as usize, bg);
+    let rows = ConeRows::new(&projection, cone.alpha_deg, width, height, bg);
+    let mut scratch = vec![0u8; width as usize * 3];
     for (r, px) in frame.as_bytes_mut().chunks_exact_mut(width as usize * 3).enumerate() {
-        raster.fill_row(r, &mut mask_row);
-        blender.blend_row(px, &mask_row);
+        scratch.copy_from_slice(px);
+        rows.guide_row(r, &scratch, px);
     }
     Ok(GuideOutcome::Applied)
+}
+
+/// Like [`action_guide`], but leaves `frame` untouched and writes the guided frame into `out`
+/// (resized to the frame's byte length; a copy of `frame` when guidance does not apply). Reusing
+/// `out` across calls avoids both the allocation and the separate copy.
+pub fn action_guide_into(
+    pose: &EefPose,
+    cone: &ActionCone,
+    camera: &PinholeCamera,
+    frame: &RgbFrame,
+    bg: [u8; 3],
+    out: &mut Vec<u8>,
+) -> Result<GuideOutcome, GuidanceError> {
+    let (width, height) = (frame.width(), frame.height());
+    let projection = match project_cone(pose, cone, camera, width, height)? {
+        Ok(p) => p,
+        Err(reason) => {
+            out.clear();
+            out.extend_from_slice(frame.as_bytes());
+            return Ok(GuideOutcome::NotApplicable(reason));
+        }
+    };
+    out.resize(frame.as_bytes().len(), 0);
+    let rows = ConeRows::new(&projection, cone.alpha_deg, width, height, bg);
+    let n3 = width as usize * 3;
+    for (r, (dst, src)) in
+        out.chunks_exact_mut(n3).zip(frame.as_bytes().chunks_exact(n3)).enumerate()
+    {
+        rows.guide_row(r, src, dst);
+    }
+    Ok(GuideOutcome::Applied)
+}
+
+/// Row-by-row fused cone + blend: per row, the column spans that may be inside the cone
+/// ([`ConeSpans`]) are blended with the cone weight, the others filled with `bg`.
+struct ConeRows {
+    raster: ConeRaster,
+    /// Per row `(a, b)`: columns `[a, b)` are the inner span (see [`ConeSpans`]).
+    spans: Vec<(u32, u32)>,
+    inner_is_cone: bool,
+    /// The pixel within [`BASE_RADIUS_SQ`] of the base, `(row, column)`, if there is one.
+    base_pixel: Option<(usize, usize)>,
+    weights: kernels::ConeWeights,
+    bg96: [[i16; 32]; 3],
+    bg_row: Vec<u8>,
+}
+
+impl ConeRows {
+    fn new(p: &ConeProjection, alpha_deg: f64, width: u32, height: u32, bg: [u8; 3]) -> Self {
+        let raster = ConeRaster::new(p, alpha_deg, width);
+        let half_cos = (alpha_deg.to_radians() / 2.0).cos();
+        let (du, dv) = raster.direction;
+        let cone_spans = ConeSpans::new(p, alpha_deg, width);
+        let mut spans = vec![(0, 0); height as usize];
+        cone_spans.rows(&mut spans);
+        let (c, r) = (p.base.0.round(), p.base.1.round());
+        let base_pixel = (c >= 0.0 && r >= 0.0 && c < f64::from(width) && r < f64::from(height))
+            .then(|| {
+                let (dx, dy) = ((c - p.base.0) as f32, (r - p.base.1) as f32);
+                (dx * dx + dy * dy <= BASE_RADIUS_SQ).then_some((r as usize, c as usize))
+            })
+            .flatten();
+        Self {
+            spans,
+            inner_is_cone: cone_spans.inner_is_cone,
+            base_pixel,
+            weights: kernels::ConeWeights::new(du, dv, half_cos),
+            raster,
+            bg96: kernels::background_96(bg),
+            bg_row: bg.repeat(width as usize),
+        }
+    }
+
+    /// `dst` = row `r` of `src` guided; both are one row of interleaved channels.
+    fn guide_row(&self, r: usize, src: &[u8], dst: &mut [u8]) {
+        let dy = (r as f64 - self.raster.base_row) as f32;
+        let (a, b) = self.spans[r];
+        let (a, b, w) = (a as usize, b as usize, self.raster.dxs.len());
+        let cone = |dst: &mut [u8], lo: usize, hi: usize| {
+            if lo < hi {
+                let (d, s) = (&mut dst[3 * lo..3 * hi], &src[3 * lo..3 * hi]);
+                let (dxs, bg) = (&self.raster.dxs[lo..hi], &self.bg96);
+                kernels::cone_blend(d, s, dxs, dy, &self.weights, bg);
+            }
+        };
+        if self.inner_is_cone {
+            cone(dst, a, b);
+            dst[..3 * a].copy_from_slice(&self.bg_row[..3 * a]);
+            dst[3 * b..].copy_from_slice(&self.bg_row[3 * b..]);
+        } else {
+            cone(dst, 0, a);
+            cone(dst, b, w);
+            dst[3 * a..3 * b].copy_from_slice(&self.bg_row[3 * a..3 * b]);
+        }
+        if let Some((br, bc)) = self.base_pixel
+            && br == r
+        {
+            // M = 1: the pixel itself.
+            dst[3 * bc..3 * bc + 3].copy_from_slice(&src[3 * bc..3 * bc + 3]);
+        }
+    }
+}
+
+/// Which columns of a row can have `M > 0`, from the cone's two boundary rays: for
+/// `α ≤ 180°` the cone is the wedge `|∠(p, d)| ≤ α/2`, the intersection of two half-planes
+/// through the base, so on each row a column interval `[a, b)` (widened by [`SPAN_MARGIN_PX`]);
+/// for `α > 180°` the zero set is the mirrored wedge of half-angle `180° − α/2` around `−d`,
+/// and `[a, b)` is where `M = 0` for sure (narrowed by the margin).
+struct ConeSpans {
+    /// Half-plane constraints `k · dx + c · dy ≥ t` on the offset `(dx, dy)` from the base.
+    planes: [(f64, f64, f64); 2],
+    base: (f64, f64),
+    width: usize,
+    inner_is_cone: bool,
+}
+
+/// Perpendicular margin, pixels, kept between a span boundary and the cone's edge, so that
+/// pixels filled with `bg` are strictly outside the cone despite rounding.
+const SPAN_MARGIN_PX: f64 = 1.0;
+
+impl ConeSpans {
+    fn new(p: &ConeProjection, alpha_deg: f64, width: u32) -> Self {
+        let half = alpha_deg.to_radians() / 2.0;
+        let dn = p.direction.0.hypot(p.direction.1);
+        let (ux, uy) = (p.direction.0 / dn, p.direction.1 / dn);
+        let inner_is_cone = half <= std::f64::consts::FRAC_PI_2;
+        // The wedge of half-angle `phi` around `(ax, ay)`: cross(e−, p) ≥ 0 and cross(p, e+) ≥ 0
+        // with e± the axis rotated by ±phi; cross(a, b) = a.x · b.y − a.y · b.x.
+        let (ax, ay, phi, t) = if inner_is_cone {
+            (ux, uy, half, -SPAN_MARGIN_PX)
+        } else {
+            (-ux, -uy, std::f64::consts::PI - half, SPAN_MARGIN_PX)
+        };
+        let rot =
+            |s: f64| (ax * phi.cos() - ay * s * phi.sin(), ax * s * phi.sin() + ay * phi.cos());
+        let (em, ep) = (rot(-1.0), rot(1.0));
+        Self {
+            // cross(e−, p) = e−.x · dy − e−.y · dx; cross(p, e+) = dx · e+.y − dy · e+.x.
+            planes: [(-em.1, em.0, t), (ep.1, -ep.0, t)],
+            base: p.base,
+            width: width as usize,
+            inner_is_cone,
+        }
+    }
+
+    /// Per row `r` of `out`, `(a, b)`: columns `[a, b)` are the inner span.
+    fn rows(&self, out: &mut [(u32, u32)]) {
+        span_rows(out, &self.planes, self.base, self.width as f64);
+    }
+}
+
+/// [`ConeSpans::rows`]: for row `r` and `dy = r − v0`, each plane `k · dx + c · dy ≥ t` bounds
+/// `dx` from below (`k > 0`) or above (`k < 0`), or keeps / empties the whole row (`k = 0`).
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn span_rows(out: &mut [(u32, u32)], planes: &[(f64, f64, f64); 2], base: (f64, f64), w: f64) {
+    // Per plane, the bound on dx as `p + q · dy` and its side `s` (+1 lower, −1 upper), or for
+    // k = 0 (`s = 0`) the row test `q · dy ≥ p`: no division in the loop.
+    let bounds =
+        planes.map(|(k, c, t)| if k != 0.0 { (t / k, -c / k, k.signum()) } else { (t, c, 0.0) });
+    for (r, span) in out.iter_mut().enumerate() {
+        let dy = r as f64 - base.1;
+        let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+        for &(p, q, s) in &bounds {
+            if s > 0.0 {
+                lo = lo.max(p + q * dy);
+            } else if s < 0.0 {
+                hi = hi.min(p + q * dy);
+            } else if q * dy < p {
+                (lo, hi) = (f64::INFINITY, f64::NEG_INFINITY);
+            }
+        }
+        // Columns c with lo ≤ c − u0 ≤ hi; NaN-free since the planes are finite.
+        let a = (lo + base.0).ceil().clamp(0.0, w);
+        let b = ((hi + base.0).floor() + 1.0).clamp(0.0, w);
+        *span = (a as u32, b.max(a) as u32);
+    }
 }
 
 /// Rasterises the soft cone. Offsets from the base are computed in f64, the per-pixel work in
@@ -204,6 +380,10 @@ fn cone_mask(p: &ConeProjection, alpha_deg: f64, width: u32, height: u32) -> Mas
 }
 
 #[cfg(test)]
+#[path = "action_fused_tests.rs"]
+mod fused_tests;
+
+#[cfg(test)]
 mod tests {
     use super::*;
     use crate::{CameraPose, ImageTransform, Intrinsics, Orientation};
@@ -250,7 +430,7 @@ mod tests {
     }
 
     #[test]
-    fn fused_guide_equals_mask_then_blend() {
+    fn fused_guide_is_within_one_level_of_mask_then_blend() {
         let cam = overhead(ImageTransform::Rot180);
         let cone = ActionCone::along_z(0.1).unwrap();
         let data: Vec<u8> = (0..64 * 48 * 3).map(|i| (i * 7 % 251) as u8).collect();
@@ -262,7 +442,9 @@ mod tests {
         let mut separate = RgbFrame::new(64, 48, data).unwrap();
         let mask = action_mask(&pointing_plus_x(), &cone, &cam, 64, 48).unwrap();
         crate::blend(&mut separate, mask.mask().unwrap(), [128; 3]).unwrap();
-        assert_eq!(fused, separate);
+        let worst =
+            fused.as_bytes().iter().zip(separate.as_bytes()).map(|(a, b)| a.abs_diff(*b)).max();
+        assert!(worst <= Some(1), "{worst:?}");
     }
 
     #[test]

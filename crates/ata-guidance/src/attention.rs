@@ -1,6 +1,5 @@
 use ndarray::ArrayViewD;
 
-use crate::blend::background_row;
 use crate::frame::check_size;
 use crate::kernels;
 use crate::{GuidanceError, GuideOutcome, Mask, MaskOutcome, NotApplicable, RgbFrame};
@@ -120,19 +119,27 @@ impl AttentionGrid {
     /// when the grid is constant.
     pub fn normalized(&self) -> Result<Vec<f32>, NotApplicable> {
         let n = self.values.len() as f64;
-        let mean = self.values.iter().sum::<f64>() / n;
-        let var = self.values.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / n;
+        let mean = sum8(self.values.iter().copied()) / n;
+        let var = sum8(self.values.iter().map(|v| (v - mean) * (v - mean))) / n;
         let std = var.sqrt();
         if std < MIN_STD {
             return Err(NotApplicable::ConstantAttention { std });
         }
         let inv_std = 1.0 / std;
-        Ok(self.values.iter().map(|v| sigmoid(((v - mean) * inv_std) as f32)).collect())
+        let z: Vec<f32> = self.values.iter().map(|v| ((v - mean) * inv_std) as f32).collect();
+        let mut out = vec![0.0; z.len()];
+        kernels::sigmoid(&mut out, &z);
+        Ok(out)
     }
 }
 
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+/// A sum with eight independent accumulators (eight times the throughput of one chain).
+fn sum8(values: impl Iterator<Item = f64>) -> f64 {
+    let mut acc = [0.0f64; 8];
+    for (i, v) in values.enumerate() {
+        acc[i % 8] += v;
+    }
+    acc.iter().sum()
 }
 
 /// Source taps of one output coordinate: `(i0, i1, weight of i1)`.
@@ -152,9 +159,55 @@ fn bilinear_taps(src: usize, dst: usize) -> Vec<Tap> {
         .collect()
 }
 
+/// The fused rows' channel slots: per slot the pixel whose weight it holds (natural order, or
+/// the AVX-512 unpack order of [`kernels::slot_channel`]), the same for whole 64-slot blocks as
+/// a first pixel and offsets, and the per-pixel column taps with a padded scratch row.
+#[derive(Default)]
+struct SlotMap {
+    pixel: Vec<u32>,
+    first: Vec<u32>,
+    idx: Vec<i16>,
+    taps: (Vec<i32>, Vec<i32>, Vec<f32>),
+    px: Vec<i16>,
+}
+
+impl SlotMap {
+    fn new(width: usize, unpacked: bool, col_taps: &(Vec<u32>, Vec<u32>, Vec<f32>)) -> Self {
+        let n3 = width * 3;
+        let pixel: Vec<u32> = (0..n3)
+            .map(|j| (if unpacked { kernels::slot_channel(j, n3) } else { j } / 3) as u32)
+            .collect();
+        let (mut first, mut idx) = (Vec::new(), Vec::new());
+        if unpacked {
+            for block in pixel.chunks_exact(64) {
+                let p0 = block.iter().copied().min().unwrap_or(0);
+                first.push(p0);
+                idx.extend(block.iter().map(|&p| (p - p0) as i16));
+            }
+        }
+        let (i0, i1, t) = col_taps;
+        Self {
+            pixel,
+            first,
+            idx,
+            taps: (
+                i0.iter().map(|&x| x as i32).collect(),
+                i1.iter().map(|&x| x as i32).collect(),
+                t.clone(),
+            ),
+            px: vec![0; width + 32],
+        }
+    }
+}
+
+impl Default for AttentionMasker {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 /// Reusable attention-mask builder: keeps the interpolation taps and scratch rows between calls
 /// (a controller sends the same sizes every step).
-#[derive(Default)]
 pub struct AttentionMasker {
     /// (grid rows, grid cols, width, height) the taps were computed for.
     key: (usize, usize, u32, u32),
@@ -164,15 +217,36 @@ pub struct AttentionMasker {
     row_taps: Vec<Tap>,
     /// The grid interpolated along rows: `grid rows x width`.
     rows: Vec<f32>,
-    /// `rows` once per channel in Q14, and twice the difference to the next grid row.
-    rows3: Vec<u16>,
+    /// `rows` once per channel in Q15, and the difference to the next grid row.
+    rows3: Vec<i16>,
     diffs3: Vec<i16>,
+    /// The background over one row of channels, for `bg_key = (bg, width)`.
+    bg_row: Vec<i16>,
+    bg_key: ([u8; 3], u32),
+    /// One pixel row, for the in-place path.
+    scratch: Vec<u8>,
+    /// Where each channel slot of the fused rows takes its weight from.
+    slots: SlotMap,
+    /// The fused rows use the AVX-512 unpack order ([`kernels::slot_channel`]).
+    unpacked: bool,
 }
 
 impl AttentionMasker {
     /// A builder with empty scratch buffers.
     pub fn new() -> Self {
-        Self::default()
+        Self {
+            key: (0, 0, 0, 0),
+            col_taps: Default::default(),
+            row_taps: Vec::new(),
+            rows: Vec::new(),
+            rows3: Vec::new(),
+            diffs3: Vec::new(),
+            bg_row: Vec::new(),
+            bg_key: ([0; 3], 0),
+            scratch: Vec::new(),
+            slots: SlotMap::default(),
+            unpacked: kernels::unpack_layout(),
+        }
     }
 
     /// The attention mask for a `width x height` frame (see [`attention_mask`]).
@@ -197,63 +271,127 @@ impl AttentionMasker {
     }
 
     /// Attention guidance in one pass, the fast path: blends `frame` row by row as the mask is
-    /// interpolated (16-bit fixed point, Q14 weights), without materialising the f32 mask.
-    /// Within one level per channel of [`Self::mask`] followed by [`crate::blend`].
+    /// interpolated (16-bit fixed point, Q15 weights), without materialising the f32 mask.
+    /// Within one level per channel of [`Self::mask`] followed by [`crate::blend`] (both are
+    /// within 0.5 + 0.03 of the exact blend).
     pub fn guide(
         &mut self,
         grid: &AttentionGrid,
         frame: &mut RgbFrame,
         bg: [u8; 3],
     ) -> Result<GuideOutcome, GuidanceError> {
-        let (width, height) = (frame.width(), frame.height());
-        let cells = match grid.normalized() {
-            Ok(cells) => cells,
-            Err(reason) => return Ok(GuideOutcome::NotApplicable(reason)),
-        };
-        self.horizontal_pass(grid, &cells, width, height);
-        // Each interpolated grid row once per channel in Q14 and twice its difference to the
-        // next row: an output row is then one fused lerp-and-blend pass with no spreading.
-        let (w, n3, last) = (width as usize, width as usize * 3, grid.rows - 1);
-        let mut q = vec![0u16; w];
-        self.rows3.resize(grid.rows * n3, 0);
-        for (row, row3) in self.rows.chunks_exact(w).zip(self.rows3.chunks_exact_mut(n3)) {
-            kernels::to_q14(&mut q, row);
-            kernels::spread3(row3, &q);
+        if let Err(reason) = self.prepare(grid, frame.width(), frame.height(), bg) {
+            return Ok(GuideOutcome::NotApplicable(reason));
         }
+        let n3 = frame.width() as usize * 3;
+        let mut scratch = std::mem::take(&mut self.scratch);
+        scratch.resize(n3, 0);
+        for (r, px) in frame.as_bytes_mut().chunks_exact_mut(n3).enumerate() {
+            scratch.copy_from_slice(px);
+            self.guide_row(r, &scratch, px);
+        }
+        self.scratch = scratch;
+        Ok(GuideOutcome::Applied)
+    }
+
+    /// Like [`Self::guide`], but leaves `frame` untouched and writes the guided frame into `out`
+    /// (resized to the frame's byte length; a copy of `frame` when guidance does not apply).
+    /// Reusing `out` across calls avoids both the allocation and the separate copy.
+    pub fn guide_into(
+        &mut self,
+        grid: &AttentionGrid,
+        frame: &RgbFrame,
+        bg: [u8; 3],
+        out: &mut Vec<u8>,
+    ) -> Result<GuideOutcome, GuidanceError> {
+        if let Err(reason) = self.prepare(grid, frame.width(), frame.height(), bg) {
+            out.clear();
+            out.extend_from_slice(frame.as_bytes());
+            return Ok(GuideOutcome::NotApplicable(reason));
+        }
+        out.resize(frame.as_bytes().len(), 0);
+        let n3 = frame.width() as usize * 3;
+        for (r, (dst, src)) in
+            out.chunks_exact_mut(n3).zip(frame.as_bytes().chunks_exact(n3)).enumerate()
+        {
+            self.guide_row(r, src, dst);
+        }
+        Ok(GuideOutcome::Applied)
+    }
+
+    /// Normalises and interpolates the grid along rows, then stores each interpolated grid row
+    /// once per channel in Q15 with its difference to the next row: an output row is then one
+    /// fused lerp-and-blend pass with no spreading.
+    fn prepare(
+        &mut self,
+        grid: &AttentionGrid,
+        width: u32,
+        height: u32,
+        bg: [u8; 3],
+    ) -> Result<(), NotApplicable> {
+        let cells = grid.normalized()?;
+        let n3 = width as usize * 3;
+        let key = (grid.rows, grid.cols, width, height);
+        if self.key != key || self.slots.pixel.len() != n3 {
+            self.set_taps(grid, width, height);
+            self.slots = SlotMap::new(width as usize, self.unpacked, &self.col_taps);
+        }
+        self.rows3.resize(grid.rows * n3, 0);
+        let m = &mut self.slots;
+        let (i0, i1, t) = &m.taps;
+        for (row, row3) in cells.chunks_exact(grid.cols).zip(self.rows3.chunks_exact_mut(n3)) {
+            kernels::lerp_q15_row(&mut m.px[..width as usize], row, i0, i1, t);
+            kernels::spread_slots(row3, &m.px, &m.pixel, &m.first, &m.idx);
+        }
+        let last = grid.rows - 1;
         self.diffs3.resize(self.rows3.len(), 0);
         for (g, d) in self.diffs3.chunks_exact_mut(n3).enumerate() {
             let next = (g + 1).min(last);
-            kernels::double_diff(d, &self.rows3[next * n3..][..n3], &self.rows3[g * n3..][..n3]);
+            kernels::diff_i16(d, &self.rows3[next * n3..][..n3], &self.rows3[g * n3..][..n3]);
         }
-        let bg_row = background_row(width as usize, bg);
-        let pixel_rows = frame.as_bytes_mut().chunks_exact_mut(n3);
-        for (px, &(y0, _, t)) in pixel_rows.zip(&self.row_taps) {
-            let t15 = (t * 32768.0).min(32767.0) as i16;
-            let (a, d2) = (&self.rows3[y0 * n3..][..n3], &self.diffs3[y0 * n3..][..n3]);
-            kernels::blend_channels_lerp_q14(px, a, d2, t15, &bg_row);
+        if self.bg_key != (bg, width) || self.bg_row.len() != n3 {
+            self.bg_row = (0..n3)
+                .map(|j| if self.unpacked { kernels::slot_channel(j, n3) } else { j })
+                .map(|c| i16::from(bg[c % 3]))
+                .collect();
+            self.bg_key = (bg, width);
         }
-        Ok(GuideOutcome::Applied)
+        Ok(())
+    }
+
+    /// `dst` = pixel row `r` of `src` blended with its interpolated mask row.
+    fn guide_row(&self, r: usize, src: &[u8], dst: &mut [u8]) {
+        let n3 = src.len();
+        let (y0, _, t) = self.row_taps[r];
+        let t15 = (t * 32768.0).min(32767.0) as i16;
+        let (a, d) = (&self.rows3[y0 * n3..][..n3], &self.diffs3[y0 * n3..][..n3]);
+        kernels::lerp_blend(dst, src, a, d, t15, &self.bg_row, self.unpacked);
     }
 
     /// Interpolates the normalised grid along rows into `self.rows` (`grid.rows x width`).
     fn horizontal_pass(&mut self, grid: &AttentionGrid, cells: &[f32], width: u32, height: u32) {
         let w = width as usize;
-        let key = (grid.rows, grid.cols, width, height);
-        if self.key != key {
-            let taps = bilinear_taps(grid.cols, w);
-            self.col_taps = (
-                taps.iter().map(|&(x0, _, _)| x0 as u32).collect(),
-                taps.iter().map(|&(_, x1, _)| x1 as u32).collect(),
-                taps.iter().map(|&(_, _, t)| t).collect(),
-            );
-            self.row_taps = bilinear_taps(grid.rows, height as usize);
-            self.key = key;
+        if self.key != (grid.rows, grid.cols, width, height) {
+            self.set_taps(grid, width, height);
         }
         self.rows.resize(grid.rows * w, 0.0);
         let (i0, i1, t) = &self.col_taps;
         for (grid_row, row) in cells.chunks_exact(grid.cols).zip(self.rows.chunks_exact_mut(w)) {
             kernels::gather_lerp(row, grid_row, i0, i1, t);
         }
+    }
+
+    /// The bilinear taps for this grid and frame size (the slot map is then stale).
+    fn set_taps(&mut self, grid: &AttentionGrid, width: u32, height: u32) {
+        let taps = bilinear_taps(grid.cols, width as usize);
+        self.col_taps = (
+            taps.iter().map(|&(x0, _, _)| x0 as u32).collect(),
+            taps.iter().map(|&(_, x1, _)| x1 as u32).collect(),
+            taps.iter().map(|&(_, _, t)| t).collect(),
+        );
+        self.row_taps = bilinear_taps(grid.rows, height as usize);
+        self.slots = SlotMap::default();
+        self.key = (grid.rows, grid.cols, width, height);
     }
 }
 
@@ -345,6 +483,58 @@ mod tests {
                 fused.as_bytes().iter().zip(separate.as_bytes()).map(|(a, b)| a.abs_diff(*b)).max();
             assert!(worst <= Some(1), "{rows}x{cols} -> {w}x{h}: {worst:?}");
         }
+    }
+
+    /// The fused path is the rounded exact blend of the exact (f64) bilinear mask, and every
+    /// layout / kernel choice and both entry points give the same bytes.
+    #[test]
+    fn fused_guide_is_the_rounded_exact_blend() {
+        for (rows, cols, w, h, seed) in [
+            (16, 16, 224, 224, 1),
+            (16, 16, 31, 9, 2),
+            (8, 8, 64, 48, 3),
+            (7, 9, 37, 23, 4),
+            (24, 24, 50, 40, 5),
+            (1, 1, 3, 2, 6),
+            (2, 3, 1, 1, 7),
+        ] {
+            let g = if rows * cols == 1 {
+                AttentionGrid::new(1, 2, vec![0.0, 1.0]).unwrap()
+            } else {
+                grid(rows, cols, seed)
+            };
+            let cells = g.normalized().unwrap();
+            let exact_mask = torch_bilinear(&cells, g.cols(), g.rows(), w, h);
+            let bg = [128, 37, 250];
+            let data: Vec<u8> = (0..w * h * 3).map(|i| (i * 29 % 256) as u8).collect();
+            let src = RgbFrame::new(w as u32, h as u32, data.clone()).unwrap();
+            let mut masker = AttentionMasker::new();
+            let mut out = Vec::new();
+            assert_eq!(masker.guide_into(&g, &src, bg, &mut out).unwrap(), GuideOutcome::Applied);
+            for (i, &got) in out.iter().enumerate() {
+                let m = f64::from(exact_mask[i / 3]);
+                let (o, b) = (f64::from(data[i]), f64::from(bg[i % 3]));
+                let exact = b + m * (o - b);
+                assert!(
+                    (f64::from(got) - exact).abs() <= 0.5 + 0.05,
+                    "{rows}x{cols} -> {w}x{h} channel {i}: {got} vs {exact}"
+                );
+            }
+            let mut in_place = src.clone();
+            masker.guide(&g, &mut in_place, bg).unwrap();
+            assert_eq!(in_place.as_bytes(), &out[..]);
+            let mut natural =
+                AttentionMasker { unpacked: !masker.unpacked, ..AttentionMasker::new() };
+            let mut out2 = Vec::new();
+            natural.guide_into(&g, &src, bg, &mut out2).unwrap();
+            assert_eq!(out2, out, "{rows}x{cols} -> {w}x{h}: layouts disagree");
+        }
+        let flat = AttentionGrid::new(2, 2, vec![0.5; 4]).unwrap();
+        let src = RgbFrame::filled(5, 4, [9, 8, 7]).unwrap();
+        let mut out = vec![1, 2, 3];
+        let outcome = AttentionMasker::new().guide_into(&flat, &src, [128; 3], &mut out).unwrap();
+        assert!(matches!(outcome, GuideOutcome::NotApplicable(_)));
+        assert_eq!(&out[..], src.as_bytes());
     }
 
     #[test]

@@ -7,8 +7,8 @@ use multiversion::multiversion;
 // (`m · 32767`), and `bg + m · (o − bg)` is formed as `bg + (((o − bg) << 7) · w) >> 16`, which
 // leaves the result in units of 1/64 before the final rounding. The deviation from exact
 // float blending stays below 0.03 of a level, so results are the exactly rounded value except
-// within 0.03 of a tie, and never more than 1 away. The fused attention row
-// (`blend_channels_lerp_q14`) uses Q14 weights and 1/32 units: below 0.06 of a level.
+// within 0.03 of a tie, and never more than 1 away. The fused guidance rows (`cone_blend`,
+// `lerp_blend`) use `mulhrs` (`vpmulhrsw`) on Q15 weights instead: one rounding multiply.
 
 /// Largest Q15 weight (`m = 1`).
 const Q15_ONE: f32 = 32767.0;
@@ -58,28 +58,6 @@ pub(crate) fn blend_channels(channels: &mut [u8], weights: &[u16], bg: &[i16]) {
     }
 }
 
-/// Attention guidance's fused row: per channel, the weight `w = a + t · d` (Q14 `a`, `d2 = 2 ·
-/// (next row − a)`, Q15 `t`, one high multiply) and the blend `bg + w · (o − bg)` (a second high
-/// multiply, the result in units of 1/32). Deviates from exact float blending by < 0.06 of a
-/// level, so it is the exactly rounded value except within 0.06 of a tie, never more than 1 off.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn blend_channels_lerp_q14(
-    channels: &mut [u8],
-    a: &[u16],
-    d2: &[i16],
-    t: i16,
-    bg: &[i16],
-) {
-    let n = channels.len().min(a.len()).min(d2.len()).min(bg.len());
-    let (channels, a, d2, bg) = (&mut channels[..n], &a[..n], &d2[..n], &bg[..n]);
-    for i in 0..n {
-        let w = a[i] as i16 + ((i32::from(d2[i]) * i32::from(t)) >> 16) as i16;
-        let x = (i16::from(channels[i]) - bg[i]) << 7;
-        let y = ((i32::from(x) * i32::from(w)) >> 16) as i16;
-        channels[i] = (bg[i] + ((y + 16) >> 5)) as u8;
-    }
-}
-
 /// One row of the horizontal bilinear pass: `out[c] = row[i0[c]] + t[c] · (row[i1[c]] −
 /// row[i0[c]])`, indices clamped into the row so the gathers need no bounds checks.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
@@ -94,23 +72,6 @@ pub(crate) fn gather_lerp(out: &mut [f32], row: &[f32], i0: &[u32], i1: &[u32], 
     }
 }
 
-/// Q14 weights (`0..=16383`) of mask values in `[0, 1]`.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn to_q14(out: &mut [u16], mask: &[f32]) {
-    const MAGIC: f32 = 12_582_912.0;
-    for (o, &m) in out.iter_mut().zip(mask) {
-        *o = ((m * 16383.0 + MAGIC).to_bits() & 0xFFFF) as u16;
-    }
-}
-
-/// `out = 2 · (next − cur)` for Q14 rows (fits in i16).
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn double_diff(out: &mut [i16], next: &[u16], cur: &[u16]) {
-    for ((o, &n), &c) in out.iter_mut().zip(next).zip(cur) {
-        *o = 2 * (n as i16 - c as i16);
-    }
-}
-
 /// `out = a + t · (b − a)`.
 #[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
 pub(crate) fn lerp_row(out: &mut [f32], a: &[f32], b: &[f32], t: f32) {
@@ -118,6 +79,32 @@ pub(crate) fn lerp_row(out: &mut [f32], a: &[f32], b: &[f32], t: f32) {
     let (out, a, b) = (&mut out[..n], &a[..n], &b[..n]);
     for i in 0..n {
         out[i] = a[i] + t * (b[i] - a[i]);
+    }
+}
+
+/// `e^x` in f32 to about 2 ulp (Cephes' `expf`: `2^n · p(r)` with `r = x − n · ln 2` and a
+/// degree-6 polynomial), branch-free so that loops over it vectorise; `x` is clamped to
+/// `[−87, 88]` (the result then under- or overflows gracefully to ~0 or ~1.6e38).
+#[inline(always)]
+fn exp_f32(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5;
+    let y = p * r * r + r + 1.0;
+    y * f32::from_bits(((n as i32 + 127) << 23) as u32)
+}
+
+/// `out = 1 / (1 + e^−z)` per element.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn sigmoid(out: &mut [f32], z: &[f32]) {
+    for (o, &x) in out.iter_mut().zip(z) {
+        *o = 1.0 / (1.0 + exp_f32(-x));
     }
 }
 
@@ -156,9 +143,311 @@ pub(crate) fn cone_row(
     }
 }
 
+/// Pixels per block of the fused cone kernel (32 weights, 96 channels).
+pub(crate) const PIXELS_PER_BLOCK: usize = 32;
+
+/// `mulhrs`: `round(a · b / 2¹⁵)` (halves up), exactly as `vpmulhrsw`.
+#[inline(always)]
+fn mulhrs(a: i16, b: i16) -> i16 {
+    ((i32::from(a) * i32::from(b) + 0x4000) >> 15) as i16
+}
+
+/// `bg + round((o − bg) · w / 2¹⁵)`, `w` Q15 in `0..=32767`: the fused paths' blend.
+#[inline(always)]
+fn blend_hrs(o: u8, w: i16, bg: i16) -> u8 {
+    (bg + mulhrs(i16::from(o) - bg, w)) as u8
+}
+
+/// The cone's per-pixel weight in Q15 as an affine map of `ψ`: `w = clamp(ψ · scale + offset,
+/// 0, one)` rounded, with `scale = 2¹⁵ / (1 − cos(α/2))`, `offset = −cos(α/2) · scale`; `(du,
+/// dv)` is the unit direction. The base pixel itself (`M = 1`) is left to the caller:
+/// [`cone_blend`] may give it any weight.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ConeWeights {
+    pub(crate) du: f32,
+    pub(crate) dv: f32,
+    pub(crate) scale: f32,
+    pub(crate) offset: f32,
+    pub(crate) one: f32,
+    /// Narrow cones, where `scale` magnifies the error of `ψ`: the AVX-512 kernel refines its
+    /// 14-bit reciprocal square root by a Newton step and clamps before converting.
+    pub(crate) narrow: bool,
+}
+
+impl ConeWeights {
+    /// Weights for a cone with half-angle cosine `half_cos` along the unit `(du, dv)`.
+    pub(crate) fn new(du: f32, dv: f32, half_cos: f64) -> Self {
+        let scale = 32768.0 / (1.0 - half_cos);
+        // Without the Newton step ψ is off by ≤ 2⁻¹⁴, i.e. ≤ scale · 2⁻¹⁴ Q15 units: keep that
+        // ≤ 0.025 of a level at |o − bg| = 255 (and far from i32 overflow).
+        let narrow = scale * 2f64.powi(-14) * 255.0 / 32768.0 > 0.025;
+        Self {
+            du,
+            dv,
+            scale: scale as f32,
+            offset: (-half_cos * scale) as f32,
+            one: 32767.0,
+            narrow,
+        }
+    }
+}
+
+/// Background colour over 96 channels (three 32-lane registers), starting at a red channel.
+pub(crate) fn background_96(bg: [u8; 3]) -> [[i16; 32]; 3] {
+    let mut out = [[0i16; 32]; 3];
+    for (i, v) in out.iter_mut().flatten().enumerate() {
+        *v = i16::from(bg[i % 3]);
+    }
+    out
+}
+
+/// Fused cone + blend over the pixels of `dxs` (column minus base column; `dy` row minus base
+/// row): `dst = bg + w · (src − bg)` with the cone weight `w` of each pixel. `src` and `dst`
+/// hold `3 · dxs.len()` interleaved channels; `bg` is [`background_96`].
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn cone_blend(
+    dst: &mut [u8],
+    src: &[u8],
+    dxs: &[f32],
+    dy: f32,
+    p: &ConeWeights,
+    bg: &[[i16; 32]; 3],
+) {
+    multiversion::target::match_target! {
+        "x86_64+avx512f+avx512bw" => crate::simd512::cone_blend(dst, src, dxs, dy, p, bg),
+        _ => cone_blend_portable(dst, src, dxs, dy, p, bg),
+    }
+}
+
+/// [`cone_blend`] without explicit SIMD: the same weights from the accurate [`inv_sqrt`].
+#[inline(always)]
+fn cone_blend_portable(
+    dst: &mut [u8],
+    src: &[u8],
+    dxs: &[f32],
+    dy: f32,
+    p: &ConeWeights,
+    bg: &[[i16; 32]; 3],
+) {
+    const MAGIC: f32 = 12_582_912.0;
+    let (dy2, dy_dv) = (dy * dy, dy * p.dv);
+    let bg = [bg[0][0], bg[0][1], bg[0][2]];
+    for ((d, s), &dx) in dst.chunks_exact_mut(3).zip(src.chunks_exact(3)).zip(dxs) {
+        let n2 = dx * dx + dy2;
+        let psi = (dx * p.du + dy_dv) * inv_sqrt(n2);
+        // NaN at the base pixel: `clamp` keeps it, and the magic rounding maps it to some weight.
+        let w = (psi * p.scale + p.offset).clamp(0.0, p.one);
+        let w = ((w + MAGIC).to_bits() & 0xFFFF) as i16;
+        for k in 0..3 {
+            d[k] = blend_hrs(s[k], w, bg[k]);
+        }
+    }
+}
+
+/// Whether this CPU runs the AVX-512 clones of the kernels here (the features of their
+/// `multiversion` target): then the fused attention rows use the unpack order of
+/// [`slot_channel`].
+pub(crate) fn unpack_layout() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512vl")
+            && std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The channel (index into a row of `n` interleaved channels) held by slot `j` in the unpack
+/// order: within each whole 64-channel block, first the low and then the high 8 bytes of each
+/// 16-byte lane (the order of `vpunpcklbw` / `vpunpckhbw`); the remainder in natural order.
+pub(crate) fn slot_channel(j: usize, n: usize) -> usize {
+    if j >= n / 64 * 64 {
+        return j;
+    }
+    let (block, q) = (j / 64, j % 64);
+    let (half, m) = (q / 32, q % 32);
+    64 * block + 16 * (m / 8) + 8 * half + m % 8
+}
+
+/// Attention guidance's fused row, Q15: per channel `w = a + round(d · t / 2¹⁵)` (`a` the
+/// weights of the grid row above, `d` the difference to the row below, `t` in Q15), then
+/// `dst = bg + round((src − bg) · w / 2¹⁵)`. `a`, `d` and `bg` have one entry per channel slot,
+/// in the unpack order of [`slot_channel`] when `unpacked`, else in natural order.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn lerp_blend(
+    dst: &mut [u8],
+    src: &[u8],
+    a: &[i16],
+    d: &[i16],
+    t: i16,
+    bg: &[i16],
+    unpacked: bool,
+) {
+    let n = dst.len().min(src.len()).min(a.len()).min(d.len()).min(bg.len());
+    let (dst, src, a, d, bg) = (&mut dst[..n], &src[..n], &a[..n], &d[..n], &bg[..n]);
+    let done = multiversion::target::match_target! {
+        "x86_64+avx512f+avx512bw" => {
+            let mut done = 0;
+            if unpacked {
+                done = crate::simd512::lerp_blend_unpacked(dst, src, a, d, t, bg);
+            }
+            let (s, aa, dd, b) = (&src[done..], &a[done..], &d[done..], &bg[done..]);
+            done + crate::simd512::lerp_blend(&mut dst[done..], s, aa, dd, t, b)
+        },
+        _ => 0,
+    };
+    if unpacked && done == 0 {
+        for j in 0..n {
+            let c = slot_channel(j, n);
+            dst[c] = blend_hrs(src[c], a[j] + mulhrs(d[j], t), bg[j]);
+        }
+        return;
+    }
+    lerp_blend_portable(&mut dst[done..], &src[done..], &a[done..], &d[done..], t, &bg[done..]);
+}
+
+#[inline(always)]
+fn lerp_blend_portable(dst: &mut [u8], src: &[u8], a: &[i16], d: &[i16], t: i16, bg: &[i16]) {
+    let n = dst.len().min(src.len()).min(a.len()).min(d.len()).min(bg.len());
+    let (dst, src, a, d, bg) = (&mut dst[..n], &src[..n], &a[..n], &d[..n], &bg[..n]);
+    for i in 0..n {
+        dst[i] = blend_hrs(src[i], a[i] + mulhrs(d[i], t), bg[i]);
+    }
+}
+
+/// Per-pixel weights spread over the channel slots of a row: `out[j] = px[slot_pixel[j]]`.
+/// `first` / `idx` describe the whole 64-slot blocks for the AVX-512 path (see
+/// `simd512::spread_blocks`; empty to skip it), and `px` has 32 entries of padding.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn spread_slots(
+    out: &mut [i16],
+    px: &[i16],
+    slot_pixel: &[u32],
+    first: &[u32],
+    idx: &[i16],
+) {
+    let done = multiversion::target::match_target! {
+        "x86_64+avx512f+avx512bw" => crate::simd512::spread_blocks(out, px, first, idx),
+        _ => {
+            let _ = (first, idx);
+            0
+        },
+    };
+    let n = out.len().min(slot_pixel.len());
+    for j in done..n {
+        out[j] = px[slot_pixel[j] as usize];
+    }
+}
+
+/// One grid row interpolated at every channel slot, in Q15 (`round(m · 2¹⁵)`, at most 32767):
+/// `out[j] = q15(row[i0[j]] + t[j] · (row[i1[j]] − row[i0[j]]))`; indices must be in the row.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn lerp_q15_row(out: &mut [i16], row: &[f32], i0: &[i32], i1: &[i32], t: &[f32]) {
+    const MAGIC: f32 = 12_582_912.0;
+    let n = out.len().min(i0.len()).min(i1.len()).min(t.len());
+    let done = multiversion::target::match_target! {
+        "x86_64+avx512f+avx512bw" => crate::simd512::lerp_q15_row16(&mut out[..n], row, &i0[..n], &i1[..n], &t[..n]),
+        _ => 0,
+    };
+    let Some(last) = row.len().checked_sub(1) else { return };
+    for j in done..n {
+        let v0 = row[(i0[j] as usize).min(last)];
+        let v1 = row[(i1[j] as usize).min(last)];
+        let m = v0 + t[j] * (v1 - v0);
+        out[j] = (((m * 32768.0).min(32767.0) + MAGIC).to_bits() & 0xFFFF) as i16;
+    }
+}
+
+/// `out = next − cur`.
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn diff_i16(out: &mut [i16], next: &[i16], cur: &[i16]) {
+    for ((o, &n), &c) in out.iter_mut().zip(next).zip(cur) {
+        *o = n - c;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The fused paths' `mulhrs` blend with Q15 weights `round(m · 2¹⁵)` (at most 32767):
+    /// within 0.01 of a level of the exact blend, and the identity at `m = 1`.
+    #[test]
+    fn mulhrs_blend_is_nearly_exact() {
+        for o in 0..=255u8 {
+            for bg in [0i16, 1, 77, 128, 200, 255] {
+                for k in 0..=400 {
+                    let m = f64::from(k) / 400.0;
+                    let w = (m * 32768.0).round().min(32767.0) as i16;
+                    let exact = f64::from(bg) + m * (f64::from(o) - f64::from(bg));
+                    let got = f64::from(blend_hrs(o, w, bg));
+                    assert!((got - exact).abs() <= 0.5 + 0.01, "o={o} bg={bg} m={m}: {got}");
+                }
+                assert_eq!(blend_hrs(o, 32767, bg), o);
+            }
+        }
+    }
+
+    /// The dispatched cone kernel (AVX-512 where available) and the portable one agree within
+    /// one level, over odd lengths (partial blocks), wide and narrow cones.
+    #[test]
+    fn cone_kernels_agree() {
+        let mut s = 5u64;
+        let mut next = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for case in 0..60 {
+            let n = 1 + (next() * 150.0) as usize;
+            let angle = next() * std::f64::consts::TAU;
+            let half_cos = [0.95, 0.7, 0.26, 0.0, -0.5, -1.0][case % 6];
+            let p = ConeWeights::new(angle.cos() as f32, angle.sin() as f32, half_cos);
+            let x0 = (next() * 2.0 - 1.0) * 100.0;
+            let dxs: Vec<f32> = (0..n).map(|c| (c as f64 - x0 + 0.37) as f32).collect();
+            let dy = ((next() * 2.0 - 1.0) * 80.0) as f32;
+            let src: Vec<u8> = (0..3 * n).map(|_| (next() * 256.0) as u8).collect();
+            let bg = background_96([128, 3, 250]);
+            let (mut a, mut b) = (vec![0u8; 3 * n], vec![0u8; 3 * n]);
+            cone_blend(&mut a, &src, &dxs, dy, &p, &bg);
+            cone_blend_portable(&mut b, &src, &dxs, dy, &p, &bg);
+            for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+                assert!(x.abs_diff(*y) <= 1, "case {case} n {n} channel {i}: {x} vs {y}");
+            }
+        }
+    }
+
+    #[test]
+    fn unpack_order_is_a_permutation() {
+        for n in [1, 63, 64, 65, 192, 672, 700] {
+            let mut seen: Vec<usize> = (0..n).map(|j| slot_channel(j, n)).collect();
+            seen.sort_unstable();
+            assert_eq!(seen, (0..n).collect::<Vec<_>>(), "{n}");
+        }
+        assert_eq!(slot_channel(8, 64), 16);
+        assert_eq!(slot_channel(32, 64), 8);
+    }
+
+    #[test]
+    fn exp_and_sigmoid_are_accurate() {
+        // The clamp range [−87, 88]; outside it the result saturates on purpose.
+        for i in -1740..=1760 {
+            let x = i as f32 * 0.05;
+            let rel = (f64::from(exp_f32(x)) / f64::from(x).exp() - 1.0).abs();
+            assert!(rel < 5e-7, "exp({x}): {rel}");
+        }
+        let z: Vec<f32> = (-400..=400).map(|i| i as f32 * 0.25).collect();
+        let mut s = vec![0.0; z.len()];
+        sigmoid(&mut s, &z);
+        for (&x, &y) in z.iter().zip(&s) {
+            let exact = 1.0 / (1.0 + (-f64::from(x)).exp());
+            assert!((f64::from(y) - exact).abs() < 1e-7 && (0.0..=1.0).contains(&y), "{x}: {y}");
+        }
+    }
 
     #[test]
     fn inv_sqrt_is_accurate() {
@@ -186,30 +475,5 @@ mod tests {
             }
         }
         assert_eq!(blend_q15_channel(200, q15(1.0), 128), 200);
-    }
-
-    /// The fused Q14 row: the interpolated weight and the blend together stay within 0.06 of a
-    /// level of exact float arithmetic.
-    #[test]
-    fn fused_q14_lerp_blend_is_nearly_exact() {
-        let (ma, mb) = (0.137f32, 0.912f32);
-        let q14 = |m: f32| (m * 16383.0).round() as u16;
-        let (a, b) = (q14(ma), q14(mb));
-        let d2 = 2 * (b as i16 - a as i16);
-        for k in 0..=64 {
-            let t = k as f32 / 64.0;
-            let t15 = (t * 32768.0).min(32767.0) as i16;
-            for bg in [0i16, 128, 255] {
-                let mut px: Vec<u8> = (0..=255).collect();
-                let n = px.len();
-                blend_channels_lerp_q14(&mut px, &vec![a; n], &vec![d2; n], t15, &vec![bg; n]);
-                for (o, &got) in px.iter().enumerate() {
-                    let m = f64::from(ma) + f64::from(t) * f64::from(mb - ma);
-                    let exact = f64::from(bg) + m * (o as f64 - f64::from(bg));
-                    assert!((f64::from(got) - exact).abs() <= 0.5 + 0.06, "o={o} t={t} bg={bg}");
-                }
-            }
-        }
-        assert_eq!(blend_q15_channel(3, q15(0.0), 128), 128);
     }
 }

@@ -14,9 +14,13 @@ mod frame;
 mod kernels;
 mod pose;
 mod schedule;
+#[cfg(target_arch = "x86_64")]
+mod simd512;
 
 pub use ablation::{BLUR_KERNEL_SIZE, gaussian_blur_9x9, random_blur_fires};
-pub use action::{ActionCone, ConeProjection, action_guide, action_mask, project_cone};
+pub use action::{
+    ActionCone, ConeProjection, action_guide, action_guide_into, action_mask, project_cone,
+};
 pub use attention::{AttentionGrid, AttentionMasker, attention_mask};
 pub use blend::{DEFAULT_BACKGROUND, blend, blend_into};
 pub use camera::{CameraPose, ImageTransform, Intrinsics, PinholeCamera};

@@ -2,6 +2,9 @@
 //!
 //! [`Args`] are the command-line options, [`LoadConfig::from_args`] validates them and
 //! [`run`] drives the load and returns a [`Report`] (printed with `Display` or as JSON).
+//! [`faultrun`] kills and restarts a backend process under that load (`ata-fault-run`).
+
+pub mod faultrun;
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -569,7 +572,7 @@ pub async fn read_server_memory(url: Option<&MetricsUrl>) -> ServerMemory {
     }
 }
 
-async fn scrape(url: &MetricsUrl) -> anyhow::Result<String> {
+pub(crate) async fn scrape(url: &MetricsUrl) -> anyhow::Result<String> {
     ensure_loopback(url.addr.ip(), "--metrics-url")?;
     let mut s = tokio::net::TcpStream::connect(url.addr)
         .await
@@ -1033,6 +1036,19 @@ async fn end_episode(
         }
         Err(s) => t.error("end_episode", &s),
     }
+}
+
+/// One `Describe` call to the middleware at `target` (5 s deadline): whether it is up and
+/// has described its backend.
+pub(crate) async fn probe_describe(target: SocketAddr) -> anyhow::Result<()> {
+    let channel = Endpoint::from_shared(format!("http://{target}"))?
+        .connect_timeout(Duration::from_secs(5))
+        .connect()
+        .await?;
+    AtaServiceClient::new(channel)
+        .describe(request(pb::DescribeRequest {}, Some(Duration::from_secs(5))))
+        .await?;
+    Ok(())
 }
 
 /// Runs the load described by `cfg` until its duration passes, `max_requests` Act calls

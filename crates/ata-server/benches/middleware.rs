@@ -13,7 +13,8 @@
 //!
 //! Environment: `ATA_BENCH_SAMPLES` (default 3000 per latency series), `ATA_BENCH_SECONDS`
 //! (throughput window, default 5), `ATA_BENCH_THREADS` (tokio workers, default 2),
-//! `ATA_BENCH_ONLY` (`components`, `latency` or `throughput`).
+//! `ATA_BENCH_ONLY` (`components`, `latency` or `throughput`), `ATA_BENCH_VIEW=1` (live view
+//! on: each step keeps its snapshot).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::sync::Arc;
@@ -103,6 +104,10 @@ fn bench_config() -> Config {
         ..Config::default()
     };
     c.guidance.preset = "none".into();
+    if std::env::var("ATA_BENCH_VIEW").is_ok_and(|v| v == "1") {
+        // The live view on: every step keeps its snapshot (see src/live_view.rs).
+        c.view_listen = "127.0.0.1:0".into();
+    }
     c
 }
 

@@ -209,6 +209,9 @@ impl App {
         episode_id: &str,
     ) -> Result<pb::EndEpisodeResponse, ServeError> {
         let session = self.sessions.end(episode_id)?;
+        if let Some(view) = self.pipeline.live_view() {
+            view.remove(episode_id);
+        }
         self.metrics.episodes_open.set(self.sessions.len() as i64);
         let summary = session.summary();
         tracing::info!(episode = %episode_id, steps = summary.steps, guided = summary.guided_steps, "episode ended");

@@ -116,6 +116,27 @@ impl Default for OnnxSection {
     }
 }
 
+/// A pool of backend endpoints (`[pool]`; used with `backends = [...]` or
+/// `backend = "pool:URI,URI,..."`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PoolSection {
+    /// `least_outstanding` (fewest calls in flight, ties round-robin) or `round_robin`.
+    pub balance: String,
+    /// Failed calls in a row (UNAVAILABLE or deadline) that eject an endpoint until its
+    /// health probe answers again.
+    pub eject_after: u32,
+    /// Extra rounds over all endpoints when every one answered UNAVAILABLE.
+    pub retries: u32,
+}
+
+impl Default for PoolSection {
+    fn default() -> Self {
+        let o = ata_backend_pool::PoolOptions::default();
+        Self { balance: "least_outstanding".into(), eject_after: o.eject_after, retries: o.retries }
+    }
+}
+
 /// The whole server configuration. Every field has a working default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -128,6 +149,9 @@ pub struct Config {
     /// over TLS `grpc+tls://host:port` / `https://host:port`) or an embedded ONNX policy
     /// (`onnx:PATH`).
     pub backend: String,
+    /// Several endpoints of the same policy used as one pool (client-side load balancing,
+    /// ejection, failover; see `[pool]`); when non-empty, `backend` must stay `mock`.
+    pub backends: Vec<String>,
     /// Deadline of each backend call, milliseconds.
     pub backend_timeout_ms: u64,
     /// Retries of a backend call answered UNAVAILABLE.
@@ -174,6 +198,13 @@ pub struct Config {
     pub mock: MockSection,
     /// Embedded ONNX Runtime backend settings (`backend = "onnx:PATH"`).
     pub onnx: OnnxSection,
+    /// Backend pool settings (`backends = [...]` / `backend = "pool:..."`).
+    pub pool: PoolSection,
+    /// Live view HTTP listen address (`/` page, `/api/episodes` JSON, PNG frames and masks);
+    /// `off` or empty disables it (the default: no snapshot is kept then).
+    pub view_listen: String,
+    /// openpi websocket protocol (`listen`, key preset, camera/state mapping, calibration).
+    pub openpi: ata_openpi::OpenpiConfig,
 }
 
 impl Default for Config {
@@ -182,6 +213,7 @@ impl Default for Config {
             listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
             metrics_listen: "127.0.0.1:9464".into(),
             backend: "mock".into(),
+            backends: Vec::new(),
             backend_timeout_ms: 5000,
             backend_retries: 3,
             max_episodes: 1024,
@@ -204,6 +236,9 @@ impl Default for Config {
             guidance: GuidanceSection::default(),
             mock: MockSection::default(),
             onnx: OnnxSection::default(),
+            pool: PoolSection::default(),
+            view_listen: "off".into(),
+            openpi: ata_openpi::OpenpiConfig::default(),
         }
     }
 }
@@ -221,8 +256,10 @@ pub struct ServeArgs {
     /// Prometheus /metrics listen address (`off` disables).
     #[arg(long, env = "ATA_METRICS_LISTEN")]
     pub metrics_listen: Option<String>,
-    /// Policy backend: `mock`, `grpc://host:port` for a remote ata.v1.PolicyBackend, or
-    /// `onnx:PATH` for an ONNX policy run in-process.
+    /// Policy backend: `mock`, `grpc://host:port` for a remote ata.v1.PolicyBackend,
+    /// `pool:grpc://a:1,grpc://b:2` for several of them (load balancing, failover),
+    /// `dns://name:port` for every address a name resolves to, or `onnx:PATH` for an ONNX
+    /// policy run in-process.
     #[arg(long, env = "ATA_BACKEND")]
     pub backend: Option<String>,
     /// Default guidance preset (paper configuration) or `none`.
@@ -294,6 +331,17 @@ pub struct ServeArgs {
     /// Log filter, e.g. `info,ata_server=debug` (`RUST_LOG` wins when set).
     #[arg(long, env = "ATA_LOG")]
     pub log: Option<String>,
+    /// Live view page listen address (`off` disables; loopback recommended). Without a value:
+    /// 127.0.0.1:8080.
+    #[arg(long, env = "ATA_VIEW_LISTEN", num_args = 0..=1, default_missing_value = "127.0.0.1:8080")]
+    pub view_listen: Option<String>,
+    /// Also serve openpi's websocket policy protocol on this address (`off` disables). Without
+    /// a value: 127.0.0.1:8000 (openpi's port).
+    #[arg(long, env = "ATA_OPENPI_LISTEN", num_args = 0..=1, default_missing_value = "127.0.0.1:8000")]
+    pub openpi_listen: Option<String>,
+    /// openpi observation key preset: `libero`, `droid`, `aloha` or `none`.
+    #[arg(long, env = "ATA_OPENPI_PRESET")]
+    pub openpi_preset: Option<String>,
     /// Print the resolved configuration as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
@@ -325,6 +373,12 @@ impl Config {
             auth_token_file => auth_token_file, tls_cert => tls_cert, tls_key => tls_key,
             tls_client_ca => tls_client_ca, backend_tls_ca => backend_tls_ca,
             backend_tls_cert => backend_tls_cert, backend_tls_key => backend_tls_key);
+        set!(view_listen => view_listen, openpi_listen => openpi.listen,
+            openpi_preset => openpi.preset);
+        if args.backend.is_some() {
+            // A backend named by flag / ATA_BACKEND replaces the file's pool.
+            c.backends.clear();
+        }
         if args.attention_freq.is_some() {
             c.guidance.attention_freq = args.attention_freq.clone();
         }
@@ -390,9 +444,41 @@ impl Config {
         if self.backend_timeout_ms == 0 {
             bail!("backend_timeout_ms: must be > 0");
         }
-        BackendSpec::parse(&self.backend)?;
+        self.backend_spec()?;
+        ata_backend_pool::Balance::parse(&self.pool.balance)
+            .map_err(|e| anyhow::anyhow!("pool.balance: {e}"))?;
+        if self.pool.eject_after == 0 {
+            bail!("pool.eject_after: must be >= 1");
+        }
         self.metrics_addr()?;
+        self.view_addr()?;
+        self.openpi_addr()?;
+        ata_openpi::Mapper::new(&self.openpi).map_err(anyhow::Error::msg)?;
         Ok(())
+    }
+
+    /// The live view address, or `None` when disabled.
+    pub fn view_addr(&self) -> anyhow::Result<Option<SocketAddr>> {
+        optional_addr("view_listen", &self.view_listen)
+    }
+
+    /// The openpi websocket address, or `None` when disabled.
+    pub fn openpi_addr(&self) -> anyhow::Result<Option<SocketAddr>> {
+        optional_addr("openpi.listen", &self.openpi.listen)
+    }
+
+    /// The backend `backend` / `backends` name: a pool when `backends` is non-empty.
+    pub fn backend_spec(&self) -> anyhow::Result<BackendSpec> {
+        if self.backends.is_empty() {
+            return BackendSpec::parse(&self.backend);
+        }
+        if self.backend.trim() != "mock" {
+            bail!(
+                "backends: set either `backend` or `backends`, not both (backend = {:?})",
+                self.backend
+            );
+        }
+        BackendSpec::pool(self.backends.iter().map(String::as_str), "backends")
     }
 
     /// The metrics address, or `None` when disabled.
@@ -449,6 +535,16 @@ impl Config {
     }
 }
 
+/// `host:port`, or `None` for empty / `off` / `none`; errors name `key`.
+fn optional_addr(key: &str, text: &str) -> anyhow::Result<Option<SocketAddr>> {
+    match text.trim() {
+        "" | "off" | "none" => Ok(None),
+        a => Ok(Some(
+            a.parse().with_context(|| format!("{key}: bad address {a:?} (want host:port)"))?,
+        )),
+    }
+}
+
 /// Which backend `backend = ...` names.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum BackendSpec {
@@ -458,6 +554,20 @@ pub enum BackendSpec {
     Grpc(String),
     /// An ONNX policy run in-process by ONNX Runtime.
     Onnx(PathBuf),
+    /// Several endpoints of the same policy as one pool (`pool:URI,URI,...`): `mock`,
+    /// remote (`grpc://`, `grpc+tls://`, `http(s)://`) or `dns://` members, no nested pools.
+    Pool(Vec<BackendSpec>),
+    /// Every address a DNS name resolves to, each an endpoint of a pool, re-resolved at each
+    /// health check (`dns://host:port`, over TLS `dns+tls://host:port`; e.g. a Kubernetes
+    /// headless Service). Alone, it is a pool of its own.
+    Dns {
+        /// The name to resolve.
+        host: String,
+        /// The port of every address.
+        port: u16,
+        /// TLS, the certificate checked against `host`.
+        tls: bool,
+    },
 }
 
 impl BackendSpec {
@@ -477,6 +587,20 @@ impl BackendSpec {
         if t.starts_with("http://") || t.starts_with("https://") {
             return Ok(Self::Grpc(t.to_string()));
         }
+        for (scheme, tls) in [("dns://", false), ("dns+tls://", true)] {
+            if let Some(rest) = t.strip_prefix(scheme) {
+                let bad = || anyhow::anyhow!("backend: {t:?}: expected {scheme}host:port");
+                let (host, port) = rest.rsplit_once(':').ok_or_else(bad)?;
+                let port: u16 = port.parse().map_err(|_| bad())?;
+                if host.is_empty() || host.contains('/') || port == 0 {
+                    return Err(bad());
+                }
+                return Ok(Self::Dns { host: host.to_string(), port, tls });
+            }
+        }
+        if let Some(list) = t.strip_prefix("pool:") {
+            return Self::pool(list.split(','), "backend");
+        }
         if let Some(path) = t.strip_prefix("onnx:") {
             if path.is_empty() {
                 bail!("backend: `onnx:` needs the model's path, e.g. onnx:policy.onnx");
@@ -484,9 +608,37 @@ impl BackendSpec {
             return Ok(Self::Onnx(PathBuf::from(path)));
         }
         bail!(
-            "backend: must be `mock`, `grpc://host:port`, `grpc+tls://host:port` or `onnx:PATH`, \
-             got {t:?}"
+            "backend: must be `mock`, `grpc://host:port`, `grpc+tls://host:port`, \
+             `dns://host:port`, `pool:grpc://host:port,...` or `onnx:PATH`, got {t:?}"
         )
+    }
+
+    /// A pool of `members` (`key` names the setting in errors).
+    pub fn pool<'a>(members: impl IntoIterator<Item = &'a str>, key: &str) -> anyhow::Result<Self> {
+        let mut out = Vec::new();
+        for (i, m) in members.into_iter().enumerate() {
+            let m = m.trim();
+            if m.is_empty() {
+                bail!("{key}: pool member {i} is empty (members are comma-separated URIs)");
+            }
+            match Self::parse(m) {
+                Ok(spec @ (Self::Grpc(_) | Self::Mock | Self::Dns { .. })) => {
+                    if out.contains(&spec) {
+                        bail!("{key}: pool member {m:?} is listed twice");
+                    }
+                    out.push(spec)
+                }
+                Ok(_) => bail!(
+                    "{key}: pool member {m:?} must be `mock`, a remote `grpc://host:port` or \
+                     `dns://host:port` (no `onnx:` or nested `pool:`)"
+                ),
+                Err(e) => bail!("{key}: pool member {i}: {e:#}"),
+            }
+        }
+        if out.is_empty() {
+            bail!("{key}: a pool needs at least one endpoint");
+        }
+        Ok(Self::Pool(out))
     }
 }
 
@@ -533,6 +685,53 @@ mod tests {
         assert!(!e.contains("two words"), "{e}");
         std::fs::write(&path, "s3cret\n").unwrap();
         assert_eq!(c.auth_token().unwrap().as_deref(), Some("s3cret"));
+    }
+
+    #[test]
+    fn backend_pools_from_the_flag_or_the_list() {
+        let spec = BackendSpec::parse("pool:grpc://a:1, grpc+tls://b:2").unwrap();
+        assert_eq!(
+            spec,
+            BackendSpec::Pool(vec![
+                BackendSpec::Grpc("http://a:1".into()),
+                BackendSpec::Grpc("https://b:2".into())
+            ])
+        );
+        let c = Config::from_toml(
+            "backends = [\"grpc://a:1\", \"grpc://b:2\"]\n[pool]\nbalance = \"round_robin\"\n",
+        )
+        .unwrap();
+        c.validate().unwrap();
+        assert!(matches!(c.backend_spec().unwrap(), BackendSpec::Pool(m) if m.len() == 2));
+        let both = Config { backend: "grpc://c:3".into(), ..c.clone() };
+        assert!(both.validate().unwrap_err().to_string().contains("not both"));
+        assert_eq!(
+            BackendSpec::parse("dns+tls://ata-policy.ns.svc:50052").unwrap(),
+            BackendSpec::Dns { host: "ata-policy.ns.svc".into(), port: 50052, tls: true }
+        );
+        assert!(matches!(
+            BackendSpec::parse("pool:dns://p:1,grpc://q:2").unwrap(),
+            BackendSpec::Pool(m) if matches!(m[0], BackendSpec::Dns { .. })
+        ));
+        for (bad, needle) in [
+            ("dns://p", "expected dns://host:port"),
+            ("dns://:1", "expected dns://host:port"),
+            ("dns://p:x", "expected dns://host:port"),
+            ("pool:", "member 0 is empty"),
+            ("pool:grpc://a:1,,grpc://b:2", "member 1 is empty"),
+            ("pool:grpc://a:1,grpc://a:1", "listed twice"),
+            ("pool:onnx:m.onnx", "no `onnx:`"),
+            ("pool:tcp://a:1", "pool member 0"),
+        ] {
+            let e = BackendSpec::parse(bad).unwrap_err().to_string();
+            assert!(e.contains(needle) && e.starts_with("backend"), "{bad}: {e}");
+        }
+        let mut c = Config { backends: vec!["grpc://a:1".into()], ..Config::default() };
+        c.pool.balance = "random".into();
+        assert!(c.validate().unwrap_err().to_string().contains("pool.balance"));
+        c.pool.balance = "least_outstanding".into();
+        c.pool.eject_after = 0;
+        assert!(c.validate().unwrap_err().to_string().contains("pool.eject_after"));
     }
 
     #[test]

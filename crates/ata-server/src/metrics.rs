@@ -131,6 +131,14 @@ impl Metrics {
         }
     }
 
+    /// Adds a collector to the registry (e.g. a backend pool's per-endpoint metrics).
+    pub fn register(
+        &self,
+        collector: Box<dyn prometheus::core::Collector>,
+    ) -> Result<(), prometheus::Error> {
+        self.registry.register(collector)
+    }
+
     /// The text exposition format.
     pub fn render(&self) -> Vec<u8> {
         let mut out = Vec::new();

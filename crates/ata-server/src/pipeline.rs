@@ -8,14 +8,15 @@ use ata_backend_core::{
     CameraAttention, Observation, PredictRequest, RgbImage,
 };
 use ata_backend_grpc::DecodeLimits;
-use ata_backend_grpc::convert::observation_from_proto;
+use ata_backend_grpc::convert::{check_observation, observation_from_proto};
 use ata_guidance::{
-    AttentionMasker, MaskOutcome, RgbFrame, StepPlan, action_mask, blend, gaussian_blur_9x9,
+    AttentionMasker, Mask, MaskOutcome, RgbFrame, StepPlan, action_mask, blend, gaussian_blur_9x9,
 };
 use ata_proto::v1 as pb;
 
 use crate::error::ServeError;
 use crate::guidance::{FailMode, Guidance};
+use crate::live_view::{CameraCapture, LiveView};
 use crate::metrics::Metrics;
 
 /// A guidance strategy.
@@ -203,18 +204,32 @@ pub struct Pipeline {
     backend: Arc<dyn Backend>,
     limits: DecodeLimits,
     metrics: Arc<Metrics>,
+    view: Option<Arc<LiveView>>,
 }
 
 struct Guided {
     index: usize,
     name: String,
     frame: Option<RgbFrame>,
+    /// The masks applied, kept for the live view (`None` when it is off).
+    masks: Option<Vec<(Strategy, Mask)>>,
 }
 
 impl Pipeline {
     /// A pipeline over `backend`.
     pub fn new(backend: Arc<dyn Backend>, limits: DecodeLimits, metrics: Arc<Metrics>) -> Self {
-        Self { backend, limits, metrics }
+        Self { backend, limits, metrics, view: None }
+    }
+
+    /// Keeps each episode's latest frames and masks in `view` (the live view).
+    pub fn with_live_view(mut self, view: Option<Arc<LiveView>>) -> Self {
+        self.view = view;
+        self
+    }
+
+    /// The live view store, when on.
+    pub fn live_view(&self) -> Option<&Arc<LiveView>> {
+        self.view.as_ref()
     }
 
     /// The backend.
@@ -230,33 +245,7 @@ impl Pipeline {
     ) -> Result<Observation, ServeError> {
         let obs = observation_from_proto(observation, &self.limits)
             .map_err(|e| ServeError::from_field(e, "observation"))?;
-        for (i, cam) in obs.cameras.iter().enumerate() {
-            let Some(spec) = info.camera(&cam.name) else {
-                let known: Vec<_> = info.cameras.iter().map(|c| c.name.as_str()).collect();
-                return Err(ServeError::invalid(
-                    format!("observation.cameras[{i}].name"),
-                    format!("unknown camera {:?}; the backend has: {}", cam.name, known.join(", ")),
-                ));
-            };
-            let (w, h) = (cam.image.width(), cam.image.height());
-            if (spec.width != 0 && spec.width != w) || (spec.height != 0 && spec.height != h) {
-                return Err(ServeError::invalid(
-                    format!("observation.cameras[{i}].image"),
-                    format!(
-                        "frame is {w}x{h} but the backend expects {}x{} for camera {:?}",
-                        spec.width, spec.height, cam.name
-                    ),
-                ));
-            }
-        }
-        if let Some(missing) =
-            info.cameras.iter().find(|c| c.required && obs.camera(&c.name).is_none())
-        {
-            return Err(ServeError::invalid(
-                "observation.cameras",
-                format!("camera {:?} is required by the backend", missing.name),
-            ));
-        }
+        check_observation(&obs, info).map_err(|e| ServeError::from_field(e, "observation"))?;
         Ok(obs)
     }
 
@@ -276,11 +265,18 @@ impl Pipeline {
 
         let step = context.step;
         let plan = guidance.schedule.plan(step);
+        // Live view: keep this step's frames and masks only when it will copy them.
+        let keep = self.view.as_ref().is_some_and(|v| v.wants(&context.episode_id, &plan));
         let mut reports = Vec::new();
         let mut guided: Vec<Guided> = Vec::new();
         for name in &guidance.cameras {
             match obs.cameras.iter().position(|c| &c.name == name) {
-                Some(index) => guided.push(Guided { index, name: name.clone(), frame: None }),
+                Some(index) => guided.push(Guided {
+                    index,
+                    name: name.clone(),
+                    frame: None,
+                    masks: keep.then(Vec::new),
+                }),
                 None => {
                     for (on, s) in [
                         (plan.attention, Strategy::Attention),
@@ -349,9 +345,17 @@ impl Pipeline {
                 reports.push(applied(Strategy::Blur, &g.name));
             }
         }
+        let mut captures = Vec::new();
         for g in guided {
+            // Live view only: reference-counted handles, no pixel copies.
+            let received = g.masks.is_some().then(|| obs.cameras[g.index].image.clone());
+            let changed = g.frame.is_some();
             if let Some(frame) = g.frame {
                 obs.cameras[g.index].image = RgbImage::from_frame(frame);
+            }
+            if let (Some(frame), Some(masks)) = (received, g.masks) {
+                let seen = changed.then(|| obs.cameras[g.index].image.clone());
+                captures.push(CameraCapture { camera: g.name, frame, seen, masks });
             }
         }
         timings.mask += mask_start.elapsed();
@@ -369,6 +373,9 @@ impl Pipeline {
         let report =
             StepReport { step, plan, layer: guidance.schedule.layer, strategies: reports, timings };
         self.metrics.record_report(&report);
+        if let Some(view) = &self.view {
+            view.record(&context.episode_id, &report, captures);
+        }
         Ok(StepOutput { actions, report })
     }
 
@@ -546,6 +553,9 @@ fn apply(
             };
             blend(&mut frame, &mask, background).map_err(internal)?;
             g.frame = Some(frame);
+            if let Some(kept) = &mut g.masks {
+                kept.push((strategy, mask));
+            }
             Ok(applied(strategy, &g.name))
         }
         MaskOutcome::NotApplicable(why) => {

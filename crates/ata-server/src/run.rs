@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use ata_backend_core::Backend;
+use ata_backend_core::{Backend, BackendError};
 use ata_backend_grpc::{
     DecodeLimits, GrpcBackend, GrpcBackendOptions, serve_backend, server_builder,
 };
@@ -23,12 +23,20 @@ use crate::metrics::{Metrics, serve_metrics};
 use crate::pipeline::Pipeline;
 use crate::service::AtaServiceImpl;
 
+/// The `grpc.health.v1` service name that reports SERVING as long as the process serves
+/// (liveness probes); `""` and `ata.v1.AtaService` follow the backend (readiness probes).
+pub const LIVENESS_SERVICE: &str = "liveness";
+
 /// A running middleware. Dropping it does not stop it: call [`RunningServer::stop`].
 pub struct RunningServer {
     /// The gRPC address it listens on.
     pub addr: SocketAddr,
     /// The `/metrics` address, when enabled.
     pub metrics_addr: Option<SocketAddr>,
+    /// The openpi websocket address, when enabled (`openpi.listen`).
+    pub openpi_addr: Option<SocketAddr>,
+    /// The live view address, when enabled (`view_listen`).
+    pub view_addr: Option<SocketAddr>,
     shutdown: watch::Sender<bool>,
     task: JoinHandle<anyhow::Result<()>>,
 }
@@ -63,7 +71,99 @@ pub(crate) async fn shutting_down(rx: &mut watch::Receiver<bool>) {
 
 /// The backend `config.backend` names. Must run inside a tokio runtime.
 pub fn backend_from_config(config: &Config) -> anyhow::Result<Arc<dyn Backend>> {
-    Ok(match BackendSpec::parse(&config.backend)? {
+    backend_from_spec(config, config.backend_spec()?)
+}
+
+/// A pool over `members`: each remote member without retries of its own (the pool fails
+/// over to the next endpoint instead, then runs `pool.retries` extra rounds); `dns://`
+/// members are re-resolved at every health check.
+fn pool_from_config(
+    config: &Config,
+    members: Vec<BackendSpec>,
+) -> anyhow::Result<Arc<ata_backend_pool::BackendPool>> {
+    let single_retry = Arc::new(Config { backend_retries: 0, ..config.clone() });
+    let mut endpoints = Vec::with_capacity(members.len());
+    let mut discoveries = Vec::new();
+    for member in members {
+        match member {
+            BackendSpec::Dns { host, port, tls } => {
+                let scheme = if tls { "https" } else { "http" };
+                let config = Arc::clone(&single_retry);
+                let domain = host.clone();
+                let connect: ata_backend_pool::Connect = Arc::new(move |addr| {
+                    let mut options = grpc_options(&config)
+                        .map_err(|e| BackendError::Internal(format!("{e:#}")))?;
+                    if tls {
+                        // The certificate names the Service, not the pod's address.
+                        let mut t = options.tls.unwrap_or_default();
+                        t.domain = Some(domain.clone());
+                        options.tls = Some(t);
+                    }
+                    Ok(Arc::new(GrpcBackend::connect_lazy(&format!("{scheme}://{addr}"), options)?)
+                        as Arc<dyn Backend>)
+                });
+                let resolver = Arc::new(ata_backend_pool::DnsResolver::new(host, port));
+                discoveries.push(ata_backend_pool::Discovery { resolver, connect });
+            }
+            other => {
+                let name = match &other {
+                    BackendSpec::Grpc(uri) => uri.clone(),
+                    other => format!("{other:?}").to_lowercase(),
+                };
+                endpoints.push((name, backend_from_spec(&single_retry, other)?));
+            }
+        }
+    }
+    let timeout = Duration::from_millis(config.backend_timeout_ms);
+    let options = ata_backend_pool::PoolOptions {
+        balance: ata_backend_pool::Balance::parse(&config.pool.balance)
+            .map_err(|e| anyhow::anyhow!("pool.balance: {e}"))?,
+        eject_after: config.pool.eject_after,
+        retries: config.pool.retries,
+        // Name resolution plus probes stay below the health check's own deadline, so one
+        // hung endpoint or resolver cannot fail it.
+        probe_timeout: (timeout / 3).max(Duration::from_millis(1)),
+        ..ata_backend_pool::PoolOptions::default()
+    };
+    tracing::info!(
+        endpoints = endpoints.len(),
+        discoveries = discoveries.len(),
+        balance = ?options.balance,
+        "backend pool"
+    );
+    Ok(Arc::new(ata_backend_pool::BackendPool::with_discovery(endpoints, discoveries, options)?))
+}
+
+/// Extra Prometheus collectors for `/metrics`.
+type Collectors = Vec<Box<dyn prometheus::core::Collector>>;
+
+/// [`backend_from_config`], plus the per-endpoint metrics when it is a pool.
+fn backend_and_collectors(config: &Config) -> anyhow::Result<(Arc<dyn Backend>, Collectors)> {
+    let members = match config.backend_spec()? {
+        BackendSpec::Pool(members) => members,
+        dns @ BackendSpec::Dns { .. } => vec![dns],
+        other => return Ok((backend_from_spec(config, other)?, Vec::new())),
+    };
+    let pool = pool_from_config(config, members)?;
+    let collector = ata_backend_pool::PoolCollector::new(Arc::clone(&pool))?;
+    Ok((pool, vec![Box::new(collector)]))
+}
+
+/// The gRPC client settings of `config`.
+fn grpc_options(config: &Config) -> anyhow::Result<GrpcBackendOptions> {
+    Ok(GrpcBackendOptions {
+        timeout: Duration::from_millis(config.backend_timeout_ms),
+        retries: config.backend_retries,
+        max_message_bytes: config.max_message_bytes,
+        tls: backend_tls(config)?,
+        ..GrpcBackendOptions::default()
+    })
+}
+
+fn backend_from_spec(config: &Config, spec: BackendSpec) -> anyhow::Result<Arc<dyn Backend>> {
+    Ok(match spec {
+        BackendSpec::Pool(members) => pool_from_config(config, members)?,
+        dns @ BackendSpec::Dns { .. } => pool_from_config(config, vec![dns])?,
         BackendSpec::Mock => {
             let mock = MockConfig {
                 predict_latency: Duration::from_micros(config.mock.predict_latency_us),
@@ -72,16 +172,7 @@ pub fn backend_from_config(config: &Config) -> anyhow::Result<Arc<dyn Backend>> 
             };
             Arc::new(MockBackend::new(mock))
         }
-        BackendSpec::Grpc(uri) => {
-            let options = GrpcBackendOptions {
-                timeout: Duration::from_millis(config.backend_timeout_ms),
-                retries: config.backend_retries,
-                max_message_bytes: config.max_message_bytes,
-                tls: backend_tls(config)?,
-                ..GrpcBackendOptions::default()
-            };
-            Arc::new(GrpcBackend::connect_lazy(&uri, options)?)
-        }
+        BackendSpec::Grpc(uri) => Arc::new(GrpcBackend::connect_lazy(&uri, grpc_options(config)?)?),
         BackendSpec::Onnx(path) => {
             let o = &config.onnx;
             let options = ata_backend_onnx::OnnxOptions {
@@ -104,6 +195,15 @@ pub fn backend_from_config(config: &Config) -> anyhow::Result<Arc<dyn Backend>> 
 
 /// Binds `config.listen` (port 0 picks a free one) and starts serving with `backend`.
 pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<RunningServer> {
+    start_with_collectors(config, backend, Vec::new()).await
+}
+
+/// [`start`], with extra collectors on `/metrics` (a backend pool's per-endpoint metrics).
+async fn start_with_collectors(
+    config: Config,
+    backend: Arc<dyn Backend>,
+    collectors: Collectors,
+) -> anyhow::Result<RunningServer> {
     config.validate()?;
     let auth = match config.auth_token()? {
         Some(token) => BearerAuth::new(&token),
@@ -124,6 +224,9 @@ pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<
         .with_context(|| format!("binding listen address {}", config.listen))?;
     let addr = listener.local_addr()?;
     let metrics = Arc::new(Metrics::new()?);
+    for c in collectors {
+        metrics.register(c).context("registering backend metrics")?;
+    }
     let metrics_listener = match config.metrics_addr()? {
         Some(a) => Some(
             TcpListener::bind(a).await.with_context(|| format!("binding metrics address {a}"))?,
@@ -138,10 +241,14 @@ pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<
     for name in HEALTH_SERVICES {
         health_reporter.set_service_status(name, ServingStatus::NotServing).await;
     }
+    // Liveness: SERVING while the process serves, whatever the backend does (a liveness
+    // probe must not restart the middleware because the policy server is down).
+    health_reporter.set_service_status(LIVENESS_SERVICE, ServingStatus::Serving).await;
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
     let limits = DecodeLimits { max_pixels: config.max_pixels, max_cameras: config.max_cameras };
     let max_in_flight = config.max_in_flight;
-    let pipeline = Pipeline::new(backend, limits, Arc::clone(&metrics));
+    let view = config.view_addr()?.map(|_| Arc::new(crate::live_view::LiveView::new()));
+    let pipeline = Pipeline::new(backend, limits, Arc::clone(&metrics)).with_live_view(view);
     let grace = Duration::from_secs(config.shutdown_grace_s);
     let max_message = config.max_message_bytes;
     let app = Arc::new(App::new(
@@ -161,6 +268,8 @@ pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<
     if let Some(l) = metrics_listener {
         tokio::spawn(serve_metrics(l, Arc::clone(&metrics), shutdown_rx.clone()));
     }
+    let openpi_addr = crate::openpi::start(&app, shutdown_rx.clone()).await?;
+    let view_addr = crate::live_view::start(&app, shutdown_rx.clone()).await?;
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(ata_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -200,7 +309,7 @@ pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<
         Ok(())
     });
     tracing::info!(%addr, metrics = ?metrics_addr, "ata middleware listening");
-    Ok(RunningServer { addr, metrics_addr, shutdown: shutdown_tx, task })
+    Ok(RunningServer { addr, metrics_addr, openpi_addr, view_addr, shutdown: shutdown_tx, task })
 }
 
 fn read_pem(path: &std::path::Path, key: &str) -> anyhow::Result<Vec<u8>> {
@@ -297,9 +406,25 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
     }
     init_tracing(config.log_format, &config.log_filter)?;
     runtime()?.block_on(async move {
-        let backend = backend_from_config(&config)?;
-        let server = start(config, backend).await?;
-        println!("listening on {}", server.addr);
+        let (backend, collectors) = backend_and_collectors(&config)?;
+        let server = start_with_collectors(config, backend, collectors).await?;
+        // A closed stdout (a script that read the first line and went) must not kill the
+        // server: write errors are ignored, unlike println!'s panic.
+        let say = |line: String| {
+            use std::io::Write;
+            let mut out = std::io::stdout().lock();
+            let _ = writeln!(out, "{line}").and_then(|()| out.flush());
+        };
+        say(format!("listening on {}", server.addr));
+        if let Some(a) = server.metrics_addr {
+            say(format!("metrics on http://{a}/metrics"));
+        }
+        if let Some(a) = server.openpi_addr {
+            say(format!("openpi websocket on ws://{a}"));
+        }
+        if let Some(a) = server.view_addr {
+            say(format!("live view on http://{a}/"));
+        }
         shutdown_signal().await;
         tracing::info!("signal received: draining in-flight calls");
         server.stop().await

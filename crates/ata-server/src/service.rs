@@ -1,7 +1,8 @@
 //! The controller-facing `ata.v1.AtaService`: unary calls and the `Episode` stream.
 
+use std::future::Future;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use ata_proto::v1 as pb;
 use pb::ata_service_server::AtaService;
@@ -83,11 +84,12 @@ impl AtaService for AtaServiceImpl {
         &self,
         request: Request<pb::ActRequest>,
     ) -> Result<Response<pb::ActResponse>, Status> {
+        let deadline = call_deadline(request.metadata());
         let r = request.into_inner();
         let span = tracing::info_span!("act", episode = %r.episode_id, step = ?r.step);
         let start = Instant::now();
         let result = match self.admit() {
-            Ok(_permit) => self.app.act(r, None).instrument(span.clone()).await,
+            Ok(_permit) => bounded(deadline, self.app.act(r, None)).instrument(span.clone()).await,
             Err(e) => Err(e),
         };
         span.in_scope(|| {
@@ -120,6 +122,35 @@ impl AtaService for AtaServiceImpl {
         request: Request<pb::EndEpisodeRequest>,
     ) -> Result<Response<pb::EndEpisodeResponse>, Status> {
         self.finish("EndEpisode", self.app.end_episode(&request.get_ref().episode_id))
+    }
+}
+
+/// The instant a unary call must be answered by, from the caller's `grpc-timeout`, and the
+/// timeout itself. The answer is due a little early (1/50 of the timeout, 1 to 10 ms): tonic
+/// turns a call still running at the full timeout into CANCELLED "Timeout expired".
+fn call_deadline(metadata: &tonic::metadata::MetadataMap) -> Option<(Instant, Duration)> {
+    let value = metadata.get("grpc-timeout")?.to_str().ok()?;
+    let timeout = ata_backend_grpc::deadline::parse_grpc_timeout(value)?;
+    let margin = (timeout / 50).clamp(Duration::from_millis(1), Duration::from_millis(10));
+    Some((Instant::now() + timeout.saturating_sub(margin.min(timeout / 2)), timeout))
+}
+
+/// Runs `call` within the caller's deadline: backend calls see it (remote ones send the time
+/// left as their own `grpc-timeout`), and at the deadline the middleware stops waiting and
+/// answers DEADLINE_EXCEEDED. Dropping `call` gives an episode's claimed step back.
+async fn bounded<T>(
+    deadline: Option<(Instant, Duration)>,
+    call: impl Future<Output = Result<T, ServeError>>,
+) -> Result<T, ServeError> {
+    let Some((at, timeout)) = deadline else { return call.await };
+    let scoped = ata_backend_grpc::deadline::scope(Some(at), call);
+    match tokio::time::timeout_at(at.into(), scoped).await {
+        Ok(result) => result,
+        Err(_) => Err(ServeError::DeadlineExceeded(format!(
+            "the caller's deadline of {} ms ran out before the backend answered; the step \
+             was not consumed: retry it",
+            timeout.as_millis()
+        ))),
     }
 }
 

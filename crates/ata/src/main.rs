@@ -1,5 +1,6 @@
 //! `ata`: ATA guidance from the command line, and the inference middleware server.
 
+mod health;
 mod mask;
 mod scene;
 
@@ -29,6 +30,8 @@ enum Command {
     Serve(Box<ata_server::ServeArgs>),
     /// Serve the deterministic mock policy as a standalone ata.v1.PolicyBackend.
     MockBackend(ata_server::MockBackendArgs),
+    /// Check a gRPC server's grpc.health.v1 status (exit 0 SERVING, 1 not): container probes.
+    Health(health::HealthArgs),
 }
 
 fn main() -> ExitCode {
@@ -37,6 +40,7 @@ fn main() -> ExitCode {
         Command::Mask(cmd) => mask::run(cmd),
         Command::Serve(args) => exit_code(ata_server::serve(*args)),
         Command::MockBackend(args) => exit_code(ata_server::mock_backend(args)),
+        Command::Health(args) => health::run(args),
     }
 }
 

@@ -72,7 +72,9 @@ impl Scene {
         let de = &mut serde_json::Deserializer::from_str(text);
         let file: SceneFile = serde_path_to_error::deserialize(de).map_err(|e| {
             let path = e.path().to_string();
-            let field = if path == "." { "scene".to_owned() } else { path };
+            // The root is `.`; an unknown empty key at the root gives an empty path (found by
+            // fuzzing): both are reported as `scene`.
+            let field = if path == "." || path.is_empty() { "scene".to_owned() } else { path };
             GuidanceError::new(field, e.into_inner().to_string())
         })?;
         let c = &file.camera;
@@ -160,5 +162,15 @@ mod tests {
         assert_eq!(Scene::from_json(&transform).unwrap_err().field, "camera.image_transform");
         let wrong_len = GOOD.replace("[0, 0, 0.5]", "[0, 0]");
         assert_eq!(Scene::from_json(&wrong_len).unwrap_err().field, "eef.position");
+    }
+
+    #[test]
+    fn an_empty_unknown_key_still_names_a_field() {
+        // Regression (fuzz/artifacts/scene): `{"": 1}` gave an error with an empty field.
+        let e = Scene::from_json(r#"{"": 1}"#).unwrap_err();
+        assert_eq!(e.field, "scene");
+        assert!(e.reason.contains("unknown field"), "{e}");
+        let e = Scene::from_json(r#"{""rotation""fx": 539.0}"#).unwrap_err();
+        assert!(!e.field.is_empty(), "{e}");
     }
 }

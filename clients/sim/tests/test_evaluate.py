@@ -1,0 +1,129 @@
+"""The evaluation harness: statistics, and the quick evaluation end to end through a real `ata serve`."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ata_sim.report import CSV_COLUMNS, paired_diff, wilson
+
+REPO = Path(__file__).resolve().parents[3]
+
+
+def test_wilson_interval_known_values() -> None:
+    lo, hi = wilson(7, 10)
+    assert abs(lo - 0.3968) < 1e-3 and abs(hi - 0.8922) < 1e-3
+    assert wilson(0, 0) == (0.0, 1.0)
+    lo, hi = wilson(0, 20)
+    assert lo == 0.0 and abs(hi - 0.1611) < 1e-3
+
+
+def test_paired_difference_newcombe() -> None:
+    # No correlation (a d = b c): Newcombe's method 10 reduces to diff -/+ sqrt of the squared Wilson arms.
+    arm = [True] * 5 + [True] * 5 + [False] * 5 + [False] * 5
+    base = [True] * 5 + [False] * 5 + [True] * 5 + [False] * 5
+    d, lo, hi = paired_diff(arm, base)
+    wl, wu = wilson(10, 20)
+    assert d == 0.0
+    assert abs(lo + ((0.5 - wl) ** 2 + (wu - 0.5) ** 2) ** 0.5) < 1e-12 and abs(hi + lo) < 1e-12
+    # Positive correlation narrows the interval against the uncorrelated formula.
+    arm = [True] * 12 + [True] * 9 + [False] * 2 + [False] * 21
+    base = [True] * 12 + [False] * 9 + [True] * 2 + [False] * 21
+    d, lo, hi = paired_diff(arm, base)
+    assert abs(d - 7 / 44) < 1e-12 and 0.0 < lo < d < hi < 0.35
+    l1, u1 = wilson(21, 44)
+    l2, u2 = wilson(14, 44)
+    p1, p2 = 21 / 44, 14 / 44
+    assert d - lo < ((p1 - l1) ** 2 + (u2 - p2) ** 2) ** 0.5
+    assert hi - d < ((u1 - p1) ** 2 + (p2 - l2) ** 2) ** 0.5
+    d, lo, hi = paired_diff([True, False], [True, False])
+    assert d == 0.0 and lo <= 0.0 <= hi  # all pairs concordant: the interval collapses to 0
+    with pytest.raises(ValueError, match="pair by seed"):
+        paired_diff([True], [True, False])
+
+
+def test_seed_ranges_are_disjoint() -> None:
+    from ata_sim.evaluate import EVAL_SEEDS, TUNE_SEEDS, seed_list
+
+    tune, ev = seed_list("tune", 300), seed_list("eval", 300)
+    assert not set(tune) & set(ev) and min(tune) == TUNE_SEEDS and min(ev) == EVAL_SEEDS
+    assert max(tune) < EVAL_SEEDS
+    assert seed_list("5:8", 3) == [5, 6, 7]
+    with pytest.raises(ValueError, match="--seeds"):
+        seed_list("bogus", 3)
+    with pytest.raises(ValueError, match="--episodes"):
+        seed_list("5:8", 4)
+
+
+def _model(tmp_path: Path) -> Path:
+    shipped = REPO / "clients" / "sim" / "models" / "vla.onnx"
+    if shipped.is_file():
+        return shipped
+    torch = pytest.importorskip("torch")
+    from ata_sim.export import export_onnx
+    from ata_sim.policy import PolicyConfig, VlaPolicy
+
+    torch.manual_seed(0)
+    path = tmp_path / "random.onnx"
+    export_onnx(VlaPolicy(PolicyConfig(d_model=32, layers=2, heads=2)).eval(), path)
+    return path
+
+
+def test_quick_evaluation_through_ata_serve(tmp_path: Path) -> None:
+    pytest.importorskip("mujoco")
+    pytest.importorskip("onnxruntime")
+    ata_bin = Path(os.environ.get("ATA_BIN", REPO / "target" / "debug" / "ata"))
+    if not ata_bin.is_file():
+        pytest.skip(f"ATA_BIN {ata_bin} not built (cargo build -p ata)")
+    from ata_sim.evaluate import main
+
+    out = tmp_path / "eval"
+    rc = main(["--quick", "--episodes", "2", "--model", str(_model(tmp_path)), "--ata-bin", str(ata_bin),
+               "--freq", "3", "--action-step", "2", "--layer", "1", "--out", str(out), "--pictures", "2"])
+    assert rc == 0
+    with (out / "results.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0].keys()) == CSV_COLUMNS
+    assert [(r["suite"], r["arm"]) for r in rows] == [("clean", "baseline"), ("clean", "ata")]
+    assert all(r["episodes"] == "2" and r["errors"] == "0" for r in rows)
+    md = (out / "results.md").read_text()
+    assert "| Method | clean | Avg S.R. | Avg S.I.C.↓ | Avg I.C.↓ |" in md
+    assert "Paired difference against baseline" in md
+
+    episodes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(episodes) == 4
+    for ep in episodes:
+        assert ep["calls"] == len(ep["log"]) >= 1
+        assert [entry[0] for entry in ep["log"]] == list(range(ep["calls"]))  # server steps 0, 1, 2, ...
+        for step, att, act, blur, applied in ep["log"]:
+            if ep["arm"] == "baseline":
+                assert (att, act, blur, applied) == (0, 0, 0, [])
+            else:
+                assert att == int(step % 3 == 0), (step, att)
+                assert act == int(step == 2), (step, act)
+                assert ("attention" in applied) == bool(att)  # a trained/random model's attention is not constant
+                assert ("action" in applied) == bool(act)  # the gripper is in front of the camera
+        if ep["arm"] == "ata":
+            assert ep["attention_applied"] == len([s for s in range(ep["calls"]) if s % 3 == 0])
+            assert ep["action_applied"] == int(ep["calls"] > 2)
+    pics = list((out / "pictures").glob("*.png"))
+    assert [p.name for p in pics] == ["clean_ata.png"]
+    from PIL import Image
+
+    img = np.asarray(Image.open(pics[0]))
+    assert img.shape[1] == 4 * (3 * 64 + 4) and img.shape[0] == 4 * 2 * (64 + 2)  # 2 rows of frame|mask|guided
+    run = json.loads((out / "run.json").read_text())
+    assert run["wall_s"] > 0 and run["exec"] == 2
+    # the table can be rebuilt from the episode log (ata_sim.report merges runs this way)
+    from ata_sim.report import results_from_episodes
+
+    rebuilt = results_from_episodes([out])
+    assert [(r.suite, r.arm, r.successes, r.n) for r in rebuilt] == [
+        (r["suite"], r["arm"], int(r["successes"]), int(r["episodes"])) for r in rows
+    ]
+    assert rebuilt[1].settings["attention_freq"] == "3" and rebuilt[1].settings["action_step"] == 2

@@ -1,0 +1,92 @@
+"""The Dockerfiles: their ENTRYPOINT/CMD and HEALTHCHECK are the commands the README
+documents, those commands exist locally, and what the images copy and point at exists."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from deploy_support import DEPLOY, REPO, Image, ata_bin, code_lines, ort_dir, parse_dockerfile, readme_section
+
+ATA = DEPLOY / "ata.Dockerfile"
+POLICY = DEPLOY / "policy.Dockerfile"
+
+
+def documented() -> list[str]:
+    return code_lines(readme_section("Deploying with containers"))
+
+
+@pytest.mark.parametrize("path", [ATA, POLICY], ids=lambda p: p.name)
+def test_image_commands_are_the_documented_ones(path: Path) -> None:
+    image = parse_dockerfile(path)
+    run = " ".join(image.entrypoint + image.cmd)
+    check = " ".join(image.healthcheck)
+    assert run and check, f"{path.name}: needs a command and a HEALTHCHECK"
+    assert run in documented(), f"{path.name} runs `{run}`; README documents {documented()}"
+    assert check in documented(), f"{path.name} checks `{check}`; README documents {documented()}"
+
+
+def test_the_ata_image() -> None:
+    image = parse_dockerfile(ATA)
+    assert len(image.stages) == 3, "builder, onnxruntime wheel, runtime"
+    assert image.stages[-1] == "${RUNTIME_IMAGE}"
+    assert image.entrypoint == ["ata"] and image.cmd == ["serve"]
+    assert image.healthcheck[:2] == ["ata", "health"]
+    assert image.user == "10001:10001"
+    assert set(image.expose) == {50051, 9464}
+    # The library the image points ORT_DYLIB_PATH at is the wheel's (same file name as the
+    # .venv's onnxruntime==1.23.2).
+    lib = Path(image.env["ORT_DYLIB_PATH"])
+    assert (ort_dir() / lib.name).exists(), f"{lib.name} is not in the onnxruntime wheel"
+    assert "onnxruntime==1.23.2" in ATA.read_text()
+    assert image.env["ATA_LISTEN"].startswith("0.0.0.0:")
+
+
+def test_the_policy_image() -> None:
+    image = parse_dockerfile(POLICY)
+    assert image.user == "10001:10001"
+    assert image.expose == [50052]
+    text = POLICY.read_text()
+    for arg in ("ARG BASE_IMAGE=", "ARG TORCH_INDEX_URL=", "ARG WITH_SIM="):
+        assert arg in text, arg
+    for source in image.copies:
+        assert (REPO / source).exists(), f"COPY {source}: not in the repository"
+    assert image.healthcheck[1] == "/opt/ata/deploy/healthcheck.py"
+
+
+def test_documented_commands_exist_locally() -> None:
+    """`ata serve` / `ata health` are real subcommands; the Python modules are importable."""
+    if not ata_bin().exists():
+        pytest.skip(f"{ata_bin()} not built")
+    for sub in ("serve", "health"):
+        r = subprocess.run([str(ata_bin()), sub, "--help"], capture_output=True, text=True, timeout=30)
+        assert r.returncode == 0, r.stderr
+    assert importlib.util.find_spec("ata_client.mock_server") is not None
+    assert (REPO / "clients" / "sim" / "src" / "ata_sim" / "serve.py").exists()
+    assert (REPO / "deploy" / "healthcheck.py").exists()
+
+
+def test_ata_health_exit_codes() -> None:
+    if not ata_bin().exists():
+        pytest.skip(f"{ata_bin()} not built")
+    from deploy_support import free_port
+
+    r = subprocess.run([str(ata_bin()), "health", "--addr", f"127.0.0.1:{free_port()}", "--timeout-ms", "500"],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1 and "unhealthy" in r.stderr, r.stderr
+    r = subprocess.run([str(ata_bin()), "health", "--addr", "ftp://x:1"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "--addr" in r.stderr, r.stderr
+
+
+def test_parser_reads_exec_forms_only(tmp_path: Path) -> None:
+    bad = tmp_path / "Dockerfile"
+    bad.write_text("FROM scratch\nCMD ata serve\n")
+    with pytest.raises(ValueError, match="exec"):
+        parse_dockerfile(bad)
+    ok = tmp_path / "Dockerfile2"
+    ok.write_text('FROM a AS b\nCMD ["x"]\nFROM c\nENV A=1 \\\n    B="two words"\nCMD ["y", "z"]\n')
+    image: Image = parse_dockerfile(ok)
+    assert image.cmd == ["y", "z"] and image.env == {"A": "1", "B": "two words"}
