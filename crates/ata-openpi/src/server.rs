@@ -217,6 +217,29 @@ async fn fail(ws: &mut Ws, message: String) {
             .await;
 }
 
+/// Reads and discards what the client is still sending (at most `limit` bytes, for at most
+/// `for_at_most`): closing a socket with unread data resets the connection, and the client
+/// would lose the error text before reading it.
+async fn drain(ws: &mut Ws, limit: usize, for_at_most: Duration) {
+    use tokio::io::AsyncRead;
+    let io = ws.get_mut();
+    let mut buf = vec![0u8; 64 * 1024];
+    let mut total = 0usize;
+    let _ = tokio::time::timeout(for_at_most, async {
+        while total < limit {
+            let mut read = tokio::io::ReadBuf::new(&mut buf);
+            let polled =
+                std::future::poll_fn(|cx| std::pin::Pin::new(&mut *io).poll_read(cx, &mut read))
+                    .await;
+            match polled {
+                Ok(()) if !read.filled().is_empty() => total += read.filled().len(),
+                _ => break,
+            }
+        }
+    })
+    .await;
+}
+
 async fn connection<P: Policy>(shared: Arc<Shared<P>>, mut ws: Ws) {
     let opened = match shared.policy.open().await {
         Ok(o) => o,
@@ -256,6 +279,7 @@ async fn connection<P: Policy>(shared: Arc<Shared<P>>, mut ws: Ws) {
                 let limit = shared.options.max_message_bytes;
                 fail(&mut ws, format!("message too large: {e} (max_message_bytes = {limit})"))
                     .await;
+                drain(&mut ws, limit.saturating_mul(4), Duration::from_secs(2)).await;
                 break;
             }
             Some(Err(e)) => {
