@@ -9,24 +9,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use ata_tests::*;
-use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
 use tonic::Code;
 use tonic::transport::{Certificate, Identity, ServerTlsConfig};
 use tonic_health::pb::health_check_response::ServingStatus;
-
-fn ca(name: &str) -> CertifiedIssuer<'static, KeyPair> {
-    let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
-    params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    params.distinguished_name.push(rcgen::DnType::CommonName, name);
-    CertifiedIssuer::self_signed(params, KeyPair::generate().unwrap()).unwrap()
-}
-
-fn leaf(issuer: &CertifiedIssuer<'static, KeyPair>, names: &[&str]) -> (String, String) {
-    let key = KeyPair::generate().unwrap();
-    let names: Vec<String> = names.iter().map(|s| s.to_string()).collect();
-    let cert = CertificateParams::new(names).unwrap().signed_by(&key, issuer).unwrap();
-    (cert.pem(), key.serialize_pem())
-}
 
 fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
     let p = dir.join(name);
@@ -70,11 +55,11 @@ fn stateless(seed: u8) -> pb::ActRequest {
 #[tokio::test]
 async fn backend_requiring_a_client_certificate() {
     let dir = tempfile::tempdir().unwrap();
-    let authority = ca("ata backend CA");
-    let (server_cert, server_key) = leaf(&authority, &["localhost", "127.0.0.1"]);
-    let (client_cert, client_key) = leaf(&authority, &["ata-middleware"]);
-    let stranger = ca("someone else");
-    let (bad_cert, bad_key) = leaf(&stranger, &["ata-middleware"]);
+    let authority = test_ca("ata backend CA");
+    let (server_cert, server_key) = test_leaf(&authority, &["localhost", "127.0.0.1"]);
+    let (client_cert, client_key) = test_leaf(&authority, &["ata-middleware"]);
+    let stranger = test_ca("someone else");
+    let (bad_cert, bad_key) = test_leaf(&stranger, &["ata-middleware"]);
     let ca_path = write(dir.path(), "ca.pem", &authority.pem());
     let (addr, stop) = mtls_backend(&server_cert, &server_key, &authority.pem()).await;
 

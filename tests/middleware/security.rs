@@ -7,7 +7,6 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use ata_tests::*;
-use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
 use tonic::Code;
 use tonic::metadata::MetadataValue;
 use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity};
@@ -127,25 +126,11 @@ struct Pki {
     other_ca: String,
 }
 
-fn ca(name: &str) -> CertifiedIssuer<'static, KeyPair> {
-    let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
-    params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    params.distinguished_name.push(rcgen::DnType::CommonName, name);
-    CertifiedIssuer::self_signed(params, KeyPair::generate().unwrap()).unwrap()
-}
-
-fn leaf(issuer: &CertifiedIssuer<'static, KeyPair>, names: &[&str]) -> (String, String) {
-    let key = KeyPair::generate().unwrap();
-    let names: Vec<String> = names.iter().map(|s| s.to_string()).collect();
-    let cert = CertificateParams::new(names).unwrap().signed_by(&key, issuer).unwrap();
-    (cert.pem(), key.serialize_pem())
-}
-
 fn pki() -> Pki {
     let dir = tempfile::tempdir().unwrap();
-    let authority = ca("ata test CA");
-    let (server_cert, server_key) = leaf(&authority, &["localhost", "127.0.0.1"]);
-    let (client_cert, client_key) = leaf(&authority, &["controller"]);
+    let authority = test_ca("ata test CA");
+    let (server_cert, server_key) = test_leaf(&authority, &["localhost", "127.0.0.1"]);
+    let (client_cert, client_key) = test_leaf(&authority, &["controller"]);
     let write = |name: &str, text: &str| {
         let p = dir.path().join(name);
         std::fs::write(&p, text).unwrap();
@@ -157,7 +142,7 @@ fn pki() -> Pki {
         server_key: write("server.key", &server_key),
         client_cert,
         client_key,
-        other_ca: ca("someone else").pem(),
+        other_ca: test_ca("someone else").pem(),
         _dir: dir,
     }
 }
@@ -233,8 +218,8 @@ async fn mtls_requires_a_client_certificate() {
         }
     }
     // A certificate from another CA: refused too.
-    let stranger = ca("stranger");
-    let (cert, key) = leaf(&stranger, &["controller"]);
+    let stranger = test_ca("stranger");
+    let (cert, key) = test_leaf(&stranger, &["controller"]);
     if let Ok(c) = tls_channel(server.addr, &ca_pem, Some((&cert, &key))).await {
         assert!(describe(c).await.is_err());
     }

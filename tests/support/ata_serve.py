@@ -6,6 +6,7 @@ import os
 import re
 import subprocess
 import tempfile
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,3 +84,18 @@ def stop_server(server: Server) -> None:
         server.proc.kill()
         server.proc.wait()
     server.log.unlink(missing_ok=True)
+
+
+@pytest.fixture()
+def serve() -> Iterator[Callable[..., Server]]:
+    """A factory: `serve(*args)` starts a server, stopped at the end of the test."""
+    started: list[Server] = []
+
+    def factory(*args: str, env: dict[str, str] | None = None) -> Server:
+        s = start_server(*args, env=env)
+        started.append(s)
+        return s
+
+    yield factory
+    for s in started:
+        stop_server(s)
