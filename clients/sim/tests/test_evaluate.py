@@ -127,3 +127,20 @@ def test_quick_evaluation_through_ata_serve(tmp_path: Path) -> None:
         (r["suite"], r["arm"], int(r["successes"]), int(r["episodes"])) for r in rows
     ]
     assert rebuilt[1].settings["attention_freq"] == "3" and rebuilt[1].settings["action_step"] == 2
+
+
+def test_sweep_arms_cover_layers_freqs_and_ata_settings() -> None:
+    import argparse
+
+    from ata_sim.evaluate import build_arms
+
+    args = argparse.Namespace(arms=["baseline"], layer=2, freq="5", action_step=0, random_blur_p=0.1, sweep=True,
+                              sweep_ata=True, sweep_freqs=["once", "1"], sweep_action_steps=[0, 4])
+    arms = {a.name: a for a in build_arms(args, 3)}
+    assert len(arms) == 1 + 3 * 2 + 2 + 2 * 2
+    assert arms["attn_L1_Fonce"].attention_freq == "once" and arms["attn_L1_Fonce"].layer == 1
+    ata = arms["ata_L2_F1_i4"]
+    assert (ata.attention_freq, ata.layer, ata.action_step) == ("1", 2, 4)
+    args.layer = 3
+    with pytest.raises(ValueError, match="--layer: 3 out of range"):
+        build_arms(args, 3)

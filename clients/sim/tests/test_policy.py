@@ -19,7 +19,19 @@ from ata_sim.train import main as train_main  # noqa: E402
 SMALL = {"d_model": 32, "layers": 2, "heads": 2}
 
 
-def write_demos(folder: Path, episodes: int = 4, steps: int = 12, seed: int = 0) -> None:
+def _camera() -> dict[str, np.ndarray]:
+    """A front camera 0.6 m before and 0.5 m above the origin, looking at it (OpenCV axes)."""
+    eye = np.array([0.0, -0.6, 0.5])
+    z = -eye / np.linalg.norm(eye)
+    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
+    x /= np.linalg.norm(x)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    c2w[:3, 3] = eye
+    return {"camera_K": np.array([[80.0, 0, 31.5], [0, 80.0, 31.5], [0, 0, 1]]), "cam_to_world": c2w}
+
+
+def write_demos(folder: Path, episodes: int = 4, steps: int = 12, seed: int = 0, camera: bool = False) -> None:
     """Tiny synthetic demos in the collector's format (random frames, a simple action rule)."""
     rng = np.random.default_rng(seed)
     folder.mkdir(parents=True, exist_ok=True)
@@ -34,7 +46,7 @@ def write_demos(folder: Path, episodes: int = 4, steps: int = 12, seed: int = 0)
         actions[:, 3] = np.where(np.arange(steps) > steps // 2, 1.0, -1.0)
         np.savez(folder / f"episode_{e:06d}.npz", images=images, states=states, actions=actions,
                  instruction=np.array(["pick up the red cube", "pick up the blue cylinder"][e % 2]),
-                 success=np.array(True), seed=np.array(e, dtype=np.int64))
+                 success=np.array(True), seed=np.array(e, dtype=np.int64), **(_camera() if camera else {}))
     # a failed episode is skipped by the loader
     np.savez(folder / "episode_999999.npz", images=images, states=states, actions=actions,
              instruction=np.array("x"), success=np.array(False), seed=np.array(999999, dtype=np.int64))
@@ -100,6 +112,29 @@ def test_train_script_runs_and_weights_round_trip(tmp_path: Path) -> None:
         assert torch.equal(a, b), k
 
 
+def test_attention_training_and_guided_frames_run(tmp_path: Path) -> None:
+    demos = tmp_path / "demos"
+    write_demos(demos, camera=True)
+    data = load_demos([demos], 64)
+    # before the first close action the target is where the gripper closes, then it moves with the TCP
+    first = data.frame_uv[: data.episode_len[0]]
+    close = int(np.flatnonzero(data.actions[: data.episode_len[0], 3] > 0)[0])
+    assert np.isfinite(first).all() and np.allclose(first[:close], first[close])
+    assert np.allclose(first[close], data.target_uv[0])
+    assert not np.allclose(first[close + 1], first[close])
+    out = tmp_path / "g.safetensors"
+    train_main(["--demos", str(demos), "--out", str(out), "--steps", "4", "--batch", "8", "--log-every", "2",
+                "--val-episodes", "1", "--d-model", "32", "--layers", "2", "--heads", "2", "--warmup", "1",
+                "--attn-weight", "0.5", "--guided-prob", "1", "--cone-prob", "1"])
+    _, info = load_policy(out)
+    assert info["attn_layer"] == 1 and info["guided_prob"] == 1.0 and info["cone_prob"] == 1.0
+    assert np.isfinite(info["attn_ce"]) and info["attn_ce"] > 0
+    with pytest.raises(ValueError, match="guided_prob"):
+        from ata_sim.train import train
+
+        train(data, PolicyConfig(**SMALL), steps=1, guided_prob=1.5)
+
+
 def test_train_rejects_missing_demos(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="demos: no such file"):
         load_demos([tmp_path / "nope"], 64)
@@ -129,9 +164,10 @@ def test_export_matches_torch_and_follows_the_contract(tmp_path: Path, coords: b
     assert sess.get_outputs()[1].shape == [1, 2, 2, model.cfg.seq_len]
 
 
-def test_shipped_model_matches_its_weights() -> None:
+@pytest.mark.parametrize("name", ["vla", "vla_attn"])
+def test_shipped_model_matches_its_weights(name: str) -> None:
     models = Path(__file__).resolve().parents[1] / "models"
-    weights, onnx_file = models / "vla.safetensors", models / "vla.onnx"
+    weights, onnx_file = models / f"{name}.safetensors", models / f"{name}.onnx"
     if not weights.is_file() or not onnx_file.is_file():
         pytest.skip("no shipped model in clients/sim/models")
     model, info = load_policy(weights)

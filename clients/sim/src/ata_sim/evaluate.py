@@ -18,7 +18,8 @@ Arms: ``baseline`` (no guidance), ``blur`` (9x9 Gaussian on step 0), ``randomblu
 probability ``--random-blur-p``), ``attn_star`` (attention at step 0 only, Freq = inf),
 ``attn`` (attention every ``--freq`` calls), ``act`` (action cone at call ``--action-step``),
 ``ata`` (attention every ``--freq`` calls + action at ``--action-step``). ``--sweep`` adds
-ATTN over every layer x ``--sweep-freqs`` and ACT over ``--sweep-action-steps``.
+ATTN over every layer x ``--sweep-freqs`` and ACT over ``--sweep-action-steps``; ``--sweep-ata``
+adds ATA at ``--layer`` over ``--sweep-freqs`` x ``--sweep-action-steps``.
 
 Seed ranges (never tune on the evaluation seeds): training demos use seeds below
 ``TUNE_SEEDS`` (the shipped policy's demos: 100000..102999); ``--seeds tune`` draws from
@@ -286,6 +287,10 @@ def build_arms(args: argparse.Namespace, num_layers: int) -> list[Arm]:
                 arms.append(Arm(f"attn_L{layer}_F{f}", attention_freq=f, layer=layer))
         for i in args.sweep_action_steps:
             arms.append(Arm(f"act_i{i}", action_step=i))
+    if args.sweep_ata:
+        for f in args.sweep_freqs:
+            for i in args.sweep_action_steps:
+                arms.append(Arm(f"ata_L{args.layer}_F{f}_i{i}", attention_freq=f, layer=args.layer, action_step=i))
     names = [a.name for a in arms]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
@@ -299,10 +304,10 @@ def build_arms(args: argparse.Namespace, num_layers: int) -> list[Arm]:
 def _sweep_table(results: list[ArmResult], base: dict[str, ArmResult]) -> str:
     from .report import paired_diff, wilson
 
-    lines = ["# Sweep (ATTN over layer x Freq, ACT over i_act)", "",
+    lines = ["# Sweep (ATTN over layer x Freq, ACT over i_act, ATA over Freq x i_act)", "",
              "| Suite | Arm | Freq | L | i_act | S.R. % [95 %] | Δ vs baseline pp [95 %] | I.C. |", "|" + "---|" * 8]
     for r in results:
-        if not (r.arm.startswith("attn_L") or r.arm.startswith("act_i") or r.arm == "baseline"):
+        if not (r.arm.startswith(("attn_L", "act_i", "ata_L")) or r.arm == "baseline"):
             continue
         lo, hi = wilson(r.successes, r.n)
         b = base.get(r.suite)
@@ -333,6 +338,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pictures", type=int, default=3, help="guided frames per arm picture (0: none)")
     ap.add_argument("--sweep", action="store_true")
     ap.add_argument("--sweep-freqs", default="once,1,2,5")
+    ap.add_argument("--sweep-ata", action="store_true",
+                    help="also ATA at --layer over --sweep-freqs x --sweep-action-steps")
     ap.add_argument("--sweep-action-steps", default="0,2,4,6")
     ap.add_argument("--quick", action="store_true", help="CI: baseline vs ata, 10 episodes, 2 pictures")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default out/eval/<time>)")
@@ -426,7 +433,7 @@ def main(argv: list[str] | None = None) -> int:
              f"{args.exec} action(s) executed per call, {args.workers} workers; total wall time {wall:.1f} s "
              f"(wall s per arm = sum of its episodes' times).", f"Command: `{command}`"]
     md = write_tables(arm_results, out, "Closed-loop evaluation through `ata serve`", notes)
-    if args.sweep:
+    if args.sweep or args.sweep_ata:
         bases = {r.suite: r for r in arm_results if r.arm == "baseline"}
         (out / "sweep.md").write_text(_sweep_table(arm_results, bases))
     pics = write_pictures(results, args.model, out / "pictures") if args.pictures else []

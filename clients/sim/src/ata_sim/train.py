@@ -32,6 +32,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from .guided_aug import attention_masks, attention_target, blend, cone_masks, localisation_loss
 from .policy import PolicyConfig, VlaPolicy, save_policy, tokenize
 
 __all__ = ["DemoSet", "load_demos", "main", "train"]
@@ -53,6 +54,11 @@ class DemoSet:
         episode_start: npt.NDArray[np.int64],
         episode_len: npt.NDArray[np.int64],
         target_uv: npt.NDArray[np.float32] | None = None,
+        *,
+        quats: npt.NDArray[np.float32] | None = None,
+        camera_k: npt.NDArray[np.float64] | None = None,
+        cam_to_world: npt.NDArray[np.float64] | None = None,
+        frame_uv: npt.NDArray[np.float32] | None = None,
     ) -> None:
         self.images = images
         self.states = states
@@ -65,6 +71,14 @@ class DemoSet:
         self.target_uv = (
             target_uv if target_uv is not None else np.full((len(instructions), 2), np.nan, dtype=np.float32)
         )
+        n, e = int(images.shape[0]), len(instructions)
+        #: per frame: the end effector's orientation quaternion (x, y, z, w)
+        self.quats = quats if quats is not None else np.tile(np.array([0, 0, 0, 1], dtype=np.float32), (n, 1))
+        #: per episode: the front camera's intrinsics (3x3) and camera-to-world pose (4x4), NaN if unknown
+        self.camera_k = camera_k if camera_k is not None else np.full((e, 3, 3), np.nan)
+        self.cam_to_world = cam_to_world if cam_to_world is not None else np.full((e, 4, 4), np.nan)
+        #: per frame: where the target object is in the image, in [-1, 1], NaN when unknown
+        self.frame_uv = frame_uv if frame_uv is not None else np.full((n, 2), np.nan, dtype=np.float32)
 
     def __len__(self) -> int:
         return int(self.images.shape[0])
@@ -96,6 +110,7 @@ def load_demos(paths: list[Path], image_size: int) -> DemoSet:
     if not files:
         raise ValueError(f"demos: no *.npz files under {[str(p) for p in paths]}")
     imgs, sts, acts, instr, lens, uvs = [], [], [], [], [], []
+    quats, ks, c2ws, fuvs = [], [], [], []
     for f in files:
         with np.load(f, allow_pickle=False) as z:
             if "success" in z and not bool(z["success"]):
@@ -117,13 +132,18 @@ def load_demos(paths: list[Path], image_size: int) -> DemoSet:
         instr.append(text)
         lens.append(im.shape[0])
         uvs.append(grasp_pixel(st, ac, cam, image_size))
+        quats.append(st[:, 3:7].astype(np.float32))
+        ks.append(np.asarray(cam[0], dtype=np.float64) if cam else np.full((3, 3), np.nan))
+        c2ws.append(np.asarray(cam[1], dtype=np.float64) if cam else np.full((4, 4), np.nan))
+        fuvs.append(object_pixels(st, ac, cam, image_size))
     if not imgs:
         raise ValueError("demos: no successful episodes")
     length = np.asarray(lens, dtype=np.int64)
     start = np.concatenate([[0], np.cumsum(length)[:-1]]).astype(np.int64)
     episode_of = np.repeat(np.arange(len(lens), dtype=np.int64), length)
     return DemoSet(np.concatenate(imgs), np.concatenate(sts), np.concatenate(acts), instr, episode_of, start, length,
-                   np.asarray(uvs, dtype=np.float32))
+                   np.asarray(uvs, dtype=np.float32), quats=np.concatenate(quats), camera_k=np.stack(ks),
+                   cam_to_world=np.stack(c2ws), frame_uv=np.concatenate(fuvs))
 
 
 def grasp_pixel(
@@ -144,6 +164,36 @@ def grasp_pixel(
     u = k[0, 0] * pc[0] / pc[2] + k[0, 2]
     v = k[1, 1] * pc[1] / pc[2] + k[1, 2]
     return (float(2 * u / (size - 1) - 1), float(2 * v / (size - 1) - 1))
+
+
+def _project_uv(points: npt.NDArray[np.float64], cam: tuple[Any, Any], size: int) -> npt.NDArray[np.float32]:
+    """World points ``[N, 3]`` to normalised pixels ``[N, 2]`` in [-1, 1]; NaN behind the camera."""
+    k, c2w = np.asarray(cam[0], dtype=np.float64), np.asarray(cam[1], dtype=np.float64)
+    pc = (points - c2w[:3, 3]) @ c2w[:3, :3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = k[0, 0] * pc[:, 0] / z + k[0, 2]
+        v = k[1, 1] * pc[:, 1] / z + k[1, 2]
+    uv = np.stack([2 * u / (size - 1) - 1, 2 * v / (size - 1) - 1], axis=1)
+    uv[z <= 0] = np.nan
+    return uv.astype(np.float32)
+
+
+def object_pixels(
+    states: npt.NDArray[np.floating], actions: npt.NDArray[np.floating], cam: tuple[Any, Any] | None, size: int
+) -> npt.NDArray[np.float32]:
+    """Per frame, where the target object is in the image, in [-1, 1] (for the attention target).
+
+    Before the expert's first "close" action the object rests where the gripper will close on
+    it; from then on it travels with the tool centre point. NaN without a close action or camera.
+    """
+    n = states.shape[0]
+    close = np.flatnonzero(actions[:, 3] > 0)
+    if cam is None or close.size == 0:
+        return np.full((n, 2), np.nan, dtype=np.float32)
+    pts = states[:, :3].astype(np.float64).copy()
+    pts[: close[0]] = pts[close[0]]
+    return _project_uv(pts, cam, size)
 
 
 def normalisation(data: DemoSet) -> dict[str, tuple[float, ...]]:
@@ -203,14 +253,29 @@ def train(
     info: dict[str, Any] | None = None,
     aux_weight: float = 1.0,
     init: VlaPolicy | None = None,
+    attn_weight: float = 0.0,
+    attn_layer: int = -1,
+    attn_sigma: float = 1.0,
+    guided_prob: float = 0.0,
+    cone_prob: float = 0.0,
 ) -> tuple[VlaPolicy, dict[str, Any]]:
-    """Train from scratch; returns the model (eval mode) and a summary dict."""
+    """Train from scratch (or on from ``init``); returns the model (eval mode) and a summary dict.
+
+    ``attn_weight`` / ``attn_layer`` / ``attn_sigma``: the attention-localisation term, and
+    ``guided_prob`` / ``cone_prob``: the share of frames greyed out with the model's own
+    attention mask / the action cone (see :mod:`ata_sim.guided_aug`).
+    """
     if steps < 1:
         raise ValueError(f"steps: must be >= 1, got {steps}")
     if batch < 1:
         raise ValueError(f"batch: must be >= 1, got {batch}")
     if val_episodes >= data.episodes:
         raise ValueError(f"val_episodes: must be < the number of episodes ({data.episodes}), got {val_episodes}")
+    for name, p in (("guided_prob", guided_prob), ("cone_prob", cone_prob)):
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"{name}: must be in [0, 1], got {p}")
+    if attn_weight < 0:
+        raise ValueError(f"attn_weight: must be >= 0, got {attn_weight}")
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -220,6 +285,9 @@ def train(
         cfg = replace(cfg, **normalisation(data))
         model = VlaPolicy(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+    layer = attn_layer if attn_layer >= 0 else cfg.layers + attn_layer
+    if (attn_weight > 0 or guided_prob > 0) and not 0 <= layer < cfg.layers:
+        raise ValueError(f"attn_layer: must be in -{cfg.layers}..{cfg.layers - 1}, got {attn_layer}")
 
     val_eps = set(rng.choice(data.episodes, size=val_episodes, replace=False).tolist()) if val_episodes else set()
     is_val = np.isin(data.episode_of, list(val_eps))
@@ -228,6 +296,11 @@ def train(
     scale = torch.tensor(cfg.action_scale)
 
     def batch_tensors(idx: npt.NDArray[np.int64], aug: bool) -> tuple[torch.Tensor, ...]:
+        x, ids, st, target, uv, _, _ = raw_batch(idx, aug)
+        return _normalise(x, cfg), ids, st, target, uv
+
+    def raw_batch(idx: npt.NDArray[np.int64], aug: bool) -> tuple[torch.Tensor, ...]:
+        """Images in 0..1 (augmented), tokens, state, target chunk, aux target, frame target, shift."""
         imgs = torch.from_numpy(data.images[idx])
         if aug:
             x, moved = augment(imgs, shift, gen)
@@ -236,8 +309,36 @@ def train(
         ids = torch.from_numpy(tokens[data.episode_of[idx]])
         st = torch.from_numpy(data.states[idx])
         target = torch.from_numpy(data.chunk(idx, cfg.horizon)) / scale
-        uv = torch.from_numpy(data.target_uv[data.episode_of[idx]]) + moved * (2.0 / (cfg.image_size - 1))
-        return _normalise(x, cfg), ids, st, target, uv
+        to_uv = moved * (2.0 / (cfg.image_size - 1))
+        uv = torch.from_numpy(data.target_uv[data.episode_of[idx]]) + to_uv
+        frame_uv = torch.from_numpy(data.frame_uv[idx]) + to_uv
+        return x, ids, st, target, uv, frame_uv, moved
+
+    def guide(x: torch.Tensor, ids: torch.Tensor, st: torch.Tensor, idx: npt.NDArray[np.int64],
+              moved: torch.Tensor) -> torch.Tensor:
+        """Grey out a random share of the batch the way ``ata serve`` would (own attention, cone)."""
+        n, _, h, w = x.shape
+        out = x
+        pick = torch.rand(n, generator=gen) < guided_prob
+        if bool(pick.any()):
+            was_training = model.training
+            model.eval()
+            with torch.no_grad():
+                _, rows, _ = model.forward_train(_normalise(x[pick], cfg), ids[pick], st[pick])
+            model.train(was_training)
+            out = out.clone()
+            out[pick] = blend(x[pick], attention_masks(rows, layer, cfg.grid, h, w))
+        pick = torch.rand(n, generator=gen) < cone_prob
+        ep = data.episode_of[idx]
+        pick &= torch.from_numpy(np.isfinite(data.cam_to_world[ep]).all(axis=(1, 2)))
+        if bool(pick.any()):
+            sel = idx[pick.numpy()]
+            m = cone_masks(torch.from_numpy(data.states[sel, :3]), torch.from_numpy(data.quats[sel]),
+                           torch.from_numpy(data.camera_k[data.episode_of[sel]]),
+                           torch.from_numpy(data.cam_to_world[data.episode_of[sel]]), h, w, shift_px=moved[pick])
+            out = out.clone() if out is x else out
+            out[pick] = blend(out[pick], m)
+        return out
 
     def lr_at(step: int) -> float:
         if step < warmup:
@@ -247,19 +348,28 @@ def train(
 
     summary: dict[str, Any] = {
         "seed": seed, "steps": steps, "batch": batch, "lr": lr, "shift": shift, "aux_weight": aux_weight,
+        "attn_weight": attn_weight, "attn_layer": layer, "attn_sigma": attn_sigma, "guided_prob": guided_prob,
+        "cone_prob": cone_prob,
         "episodes": data.episodes, "frames": len(data), "train_frames": int(train_idx.size),
         "val_episodes": sorted(int(e) for e in val_eps), **(info or {}),
     }
     t0 = time.monotonic()
-    running = 0.0
+    running, running_attn = 0.0, 0.0
     model.train()
     for step in range(steps):
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
         idx = rng.choice(train_idx, size=batch, replace=train_idx.size < batch)
-        img, ids, st, target, uv = batch_tensors(idx, aug=True)
-        raw, _, aux = model.forward_train(img, ids, st)
+        x, ids, st, target, uv, frame_uv, moved = raw_batch(idx, aug=True)
+        if guided_prob > 0 or cone_prob > 0:
+            x = guide(x, ids, st, idx, moved)
+        raw, rows, aux = model.forward_train(_normalise(x, cfg), ids, st)
         loss = torch.nn.functional.mse_loss(raw, target)
+        if attn_weight > 0:
+            q = attention_target(frame_uv, cfg.grid, cfg.image_size, attn_sigma)
+            attn_loss = localisation_loss(rows, layer, q)
+            loss = loss + attn_weight * attn_loss
+            running_attn += attn_loss.item()
         if aux is not None:
             ok = torch.isfinite(uv).all(dim=1)
             if bool(ok.any()):
@@ -275,12 +385,15 @@ def train(
             el = time.monotonic() - t0
             msg = (f"step {done}/{steps} loss {running / n:.4f} lr {lr_at(step):.2e} "
                    f"{done * batch / el:.0f} samples/s {el:.0f}s")
+            if attn_weight > 0:
+                msg += f" attn-ce {running_attn / n:.3f}"
+                summary["attn_ce"] = running_attn / n
             if val_idx.size and (done % (log_every * 5) == 0 or done == steps):
                 msg += f" val {evaluate_loss(model, val_idx, batch_tensors):.4f}"
                 model.train()
             print(msg, file=sys.stderr, flush=True)
             summary["train_loss"] = running / n
-            running = 0.0
+            running, running_attn = 0.0, 0.0
         if out is not None and (done % save_every == 0 or done == steps):
             summary["trained_steps"] = done
             summary["train_seconds"] = round(time.monotonic() - t0, 1)
@@ -334,6 +447,14 @@ def main(argv: list[str] | None = None) -> None:
                     help="continue from these weights (their architecture; the flags above are ignored)")
     ap.add_argument("--aux-weight", type=float, default=1.0,
                     help="weight of the auxiliary target-position loss (0: no auxiliary head)")
+    ap.add_argument("--attn-weight", type=float, default=0.0,
+                    help="weight of the attention-localisation loss (readout attention -> target patch)")
+    ap.add_argument("--attn-layer", type=int, default=-1, help="layer of that loss and of --guided-prob masks")
+    ap.add_argument("--attn-sigma", type=float, default=1.0, help="width of the target Gaussian, in patches")
+    ap.add_argument("--guided-prob", type=float, default=0.0,
+                    help="share of frames greyed out with the model's own attention mask, as ata serve does")
+    ap.add_argument("--cone-prob", type=float, default=0.0,
+                    help="share of frames greyed out with the action cone of their end-effector pose")
     args = ap.parse_args(argv)
     if args.threads < 1:
         ap.error(f"--threads: must be >= 1, got {args.threads}")
@@ -356,7 +477,8 @@ def main(argv: list[str] | None = None) -> None:
         data, cfg, steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup, shift=args.shift,
         seed=args.seed, val_episodes=args.val_episodes, out=args.out, save_every=args.save_every,
         log_every=args.log_every, info={"command": command, "threads": args.threads}, aux_weight=args.aux_weight,
-        init=init,
+        init=init, attn_weight=args.attn_weight, attn_layer=args.attn_layer, attn_sigma=args.attn_sigma,
+        guided_prob=args.guided_prob, cone_prob=args.cone_prob,
     )
     print(json.dumps(summary, sort_keys=True))
 
