@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -93,17 +96,25 @@ def test_attention_target_peaks_at_the_target_patch_and_the_loss_prefers_it() ->
         attention_target(uv, 8, 64, 0.0)
 
 
+def _attention_check(weights: Path, *extra: str) -> subprocess.CompletedProcess[str]:
+    # A subprocess: MuJoCo's EGL context in the pytest process breaks later torch imports.
+    return subprocess.run([sys.executable, "-m", "ata_sim.attention_check", "--weights", str(weights),
+                           "--suites", "clean", "--episodes", "6", *extra],
+                          capture_output=True, text=True, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"})
+
+
 def test_attention_check_scores_the_shipped_models() -> None:
     pytest.importorskip("mujoco")
-    from ata_sim.attention_check import check_suite
-
     models = REPO / "clients" / "sim" / "models"
-    seeds = list(range(2000000, 2000006))
-    plain = check_suite(models / "vla.safetensors", "clean", seeds, 2)
-    taught = check_suite(models / "vla_attn.safetensors", "clean", seeds, 2)
-    for r in (plain, taught):
-        assert r["episodes"] == 6 and 0.0 <= r["peak_on_target"] <= 1.0 and 0.0 < r["mass_near_target"] < 1.0
-    assert taught["mass_near_target"] > plain["mass_near_target"]
-    assert taught["mass_near_target"] > taught["uniform_mass"] * 2
-    with pytest.raises(ValueError, match="--layer"):
-        check_suite(models / "vla.safetensors", "clean", seeds[:1], 3)
+    mass = {}
+    for name in ("vla", "vla_attn"):
+        run = _attention_check(models / f"{name}.safetensors")
+        assert run.returncode == 0, run.stderr
+        row = [line for line in run.stdout.splitlines() if line.startswith("| clean |")]
+        assert len(row) == 1, run.stdout
+        _, suite, episodes, peak, near, uniform, _ = (c.strip() for c in row[0].split("|"))
+        assert episodes == "6" and 0.0 <= float(peak) <= 100.0 and float(uniform) == 0.14
+        mass[name] = float(near)
+    assert mass["vla_attn"] > mass["vla"] and mass["vla_attn"] > 2 * 0.14
+    bad = _attention_check(models / "vla.safetensors", "--layer", "3")
+    assert bad.returncode != 0 and "--layer: must be in 0..2, got 3" in bad.stderr

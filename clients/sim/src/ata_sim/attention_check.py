@@ -83,7 +83,10 @@ def main(argv: list[str] | None = None) -> None:
     print("| Suite | episodes | attention peak on the target % | mass within 1 patch of the target | uniform |")
     print("|---|---|---|---|---|")
     for suite in [s.strip() for s in args.suites.split(",") if s.strip()]:
-        r = check_suite(args.weights, suite, seeds, args.layer)
+        try:
+            r = check_suite(args.weights, suite, seeds, args.layer)
+        except (ValueError, FileNotFoundError) as e:
+            ap.error(str(e))
         print(f"| {suite} | {r['episodes']} | {100 * r['peak_on_target']:.1f} | {r['mass_near_target']:.2f} | "
               f"{r['uniform_mass']:.2f} |")
 
