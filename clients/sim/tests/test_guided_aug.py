@@ -112,7 +112,7 @@ def test_attention_check_scores_the_shipped_models() -> None:
         assert run.returncode == 0, run.stderr
         row = [line for line in run.stdout.splitlines() if line.startswith("| clean |")]
         assert len(row) == 1, run.stdout
-        _, suite, episodes, peak, near, uniform, _ = (c.strip() for c in row[0].split("|"))
+        _, _suite, episodes, peak, near, uniform, _ = (c.strip() for c in row[0].split("|"))
         assert episodes == "6" and 0.0 <= float(peak) <= 100.0 and float(uniform) == 0.14
         mass[name] = float(near)
     assert mass["vla_attn"] > mass["vla"] and mass["vla_attn"] > 2 * 0.14
