@@ -144,3 +144,24 @@ def test_sweep_arms_cover_layers_freqs_and_ata_settings() -> None:
     args.layer = 3
     with pytest.raises(ValueError, match="--layer: 3 out of range"):
         build_arms(args, 3)
+
+
+def test_oracle_arm_greys_all_but_the_target_and_follows_its_schedule() -> None:
+    from types import SimpleNamespace
+
+    from ata_sim.evaluate import _scheduled, make_arm, oracle_guided
+
+    assert [_scheduled("2", i) for i in range(4)] == [True, False, True, False]
+    assert [_scheduled("once", i) for i in range(3)] == [True, False, False]
+    assert not _scheduled("never", 0)
+    assert make_arm("oracle", 2, "5", 0, 0.1).oracle_freq == "5"
+
+    image = np.full((64, 64, 3), 200, dtype=np.uint8)
+    where = {"uv": (40.0, 20.0)}
+    camera = SimpleNamespace(project=lambda p: np.asarray(where["uv"]))
+    env = SimpleNamespace(scene=SimpleNamespace(target=SimpleNamespace(name="t")), object_pos=lambda name: np.zeros(3))
+    out = oracle_guided(env, SimpleNamespace(image=image, camera=camera))
+    assert out.shape == image.shape and out.dtype == np.uint8
+    assert out[20, 40, 0] > 190 and 128 < out[60, 2, 0] < 170  # target kept, far corner greyed (a soft mask)
+    where["uv"] = (1e6, 1e6)  # far outside the frame: a flat map, the frame goes unguided
+    np.testing.assert_array_equal(oracle_guided(env, SimpleNamespace(image=image, camera=camera)), image)

@@ -17,7 +17,10 @@ with ``StartEpisode`` overrides (arms below); every arm runs the same seeds.
 Arms: ``baseline`` (no guidance), ``blur`` (9x9 Gaussian on step 0), ``randomblur`` (steps > 0,
 probability ``--random-blur-p``), ``attn_star`` (attention at step 0 only, Freq = inf),
 ``attn`` (attention every ``--freq`` calls), ``act`` (action cone at call ``--action-step``),
-``ata`` (attention every ``--freq`` calls + action at ``--action-step``). ``--sweep`` adds
+``ata`` (attention every ``--freq`` calls + action at ``--action-step``). Outside the paper's
+table, ``oracle`` (every ``--freq`` calls) greys the frame on the client with the attention-mask
+formula applied to an ideal map (a Gaussian on the target's patch, from the simulator's
+privileged state): what attention guidance could do if the attention were right. ``--sweep`` adds
 ATTN over every layer x ``--sweep-freqs`` and ACT over ``--sweep-action-steps``; ``--sweep-ata``
 adds ATA at ``--layer`` over ``--sweep-freqs`` x ``--sweep-action-steps``.
 
@@ -61,6 +64,8 @@ TUNE_SEEDS = 1_000_000
 #: First seed of the evaluation range (the reported tables).
 EVAL_SEEDS = 2_000_000
 ARMS = ("baseline", "blur", "randomblur", "attn_star", "attn", "act", "ata")
+#: Arms outside the paper's table (a diagnostic upper bound; not in the default run).
+EXTRA_ARMS = ("oracle",)
 CAMERA = "front"
 
 
@@ -73,6 +78,10 @@ class Arm:
     layer: int = 0
     action_step: int = -1
     blur: str = "never"
+    #: Client-side "oracle attention" (``once`` or every N calls): the frame is greyed with the
+    #: server's attention-mask formula applied to an ideal map (a Gaussian on the target's
+    #: patch, from the simulator's privileged state) before it is sent; the server does not guide.
+    oracle_freq: str = "never"
 
     def overrides(self, seed: int) -> dict[str, Any]:
         """``GuidanceOverrides`` fields for the episode of ``seed`` (random blur is seeded by it)."""
@@ -98,9 +107,10 @@ def make_arm(name: str, layer: int, freq: str, action_step: int, random_blur_p: 
         "attn": Arm("attn", attention_freq=str(freq), layer=layer),
         "act": Arm("act", action_step=action_step),
         "ata": Arm("ata", attention_freq=str(freq), layer=layer, action_step=action_step),
+        "oracle": Arm("oracle", oracle_freq=str(freq)),
     }
     if name not in table:
-        raise ValueError(f"--arms: unknown arm {name!r}; known: {', '.join(ARMS)}")
+        raise ValueError(f"--arms: unknown arm {name!r}; known: {', '.join(ARMS + EXTRA_ARMS)}")
     return table[name]
 
 
@@ -140,6 +150,37 @@ def _scene(obs: Any, z_depth: float, alpha_deg: float) -> dict[str, Any]:
     }
 
 
+def _scheduled(freq: str, call: int) -> bool:
+    if freq == "never":
+        return False
+    if freq == "once":
+        return call == 0
+    return call % int(freq) == 0
+
+
+def oracle_guided(env: Any, obs: Any, grid: int = 8, sigma_patches: float = 1.0) -> Any:
+    """``obs.image`` greyed with the attention-mask formula on an ideal map of the target."""
+    from .report import load_reference
+
+    ref = _W.get("reference")
+    if ref is None:
+        ref = _W["reference"] = load_reference(REPO)
+    h, w = obs.image.shape[:2]
+    u, v = obs.camera.project(env.object_pos(env.scene.target.name))
+    centres_x = (np.arange(grid) + 0.5) * (w / grid) - 0.5
+    centres_y = (np.arange(grid) + 0.5) * (h / grid) - 0.5
+    if not (np.isfinite(u) and np.isfinite(v)):
+        return obs.image
+    ideal = np.exp(-0.5 * (((centres_y[:, None] - v) / (sigma_patches * h / grid)) ** 2
+                           + ((centres_x[None, :] - u) / (sigma_patches * w / grid)) ** 2))
+    try:
+        return ref.blend(obs.image, ref.attention_mask(ideal, h, w))
+    except ref.NotApplicable:  # the target is far outside the frame: the map is flat, as the server would not guide
+        return obs.image
+    except Exception as e:  # the reference's own exception types do not unpickle in the parent
+        raise RuntimeError(f"oracle mask: {type(e).__name__}: {e}") from None
+
+
 def run_episode(task: dict[str, Any]) -> dict[str, Any]:
     """One episode through ``ata serve``; ``task``: suite, arm (Arm fields), seed, exec, keep_frames."""
     from ata_client import AtaError, CameraParams, EefPose, Intrinsics, RobotState, Strategy
@@ -163,8 +204,9 @@ def run_episode(task: dict[str, Any]) -> dict[str, Any]:
                 cam = obs.camera
                 params = CameraParams(Intrinsics(cam.fx, cam.fy, cam.cx, cam.cy), np.asarray(cam.cam_to_world))
                 state = RobotState(eef=EefPose.from_quat_xyzw(obs.eef_pos, obs.eef_quat_xyzw), gripper=obs.gripper)
+                image = oracle_guided(env, obs) if _scheduled(arm.oracle_freq, calls) else obs.image
                 try:
-                    actions, rep = ep.act(images={CAMERA: obs.image}, instruction=obs.instruction, state=state,
+                    actions, rep = ep.act(images={CAMERA: image}, instruction=obs.instruction, state=state,
                                           cameras={CAMERA: params})
                 except AtaError as e:
                     errors += 1
