@@ -135,7 +135,7 @@ def test_sweep_arms_cover_layers_freqs_and_ata_settings() -> None:
     from ata_sim.evaluate import build_arms
 
     args = argparse.Namespace(arms=["baseline"], layer=2, freq="5", action_step=0, random_blur_p=0.1, sweep=True,
-                              sweep_ata=True, sweep_freqs=["once", "1"], sweep_action_steps=[0, 4])
+                              sweep_ata=True, sweep_freqs=["once", "1"], sweep_action_steps=[0, 4], contrast=1.0)
     arms = {a.name: a for a in build_arms(args, 3)}
     assert len(arms) == 1 + 3 * 2 + 2 + 2 * 2
     assert arms["attn_L1_Fonce"].attention_freq == "once" and arms["attn_L1_Fonce"].layer == 1
@@ -165,3 +165,34 @@ def test_oracle_arm_greys_all_but_the_target_and_follows_its_schedule() -> None:
     assert out[20, 40, 0] > 190 and 128 < out[60, 2, 0] < 170  # target kept, far corner greyed (a soft mask)
     where["uv"] = (1e6, 1e6)  # far outside the frame: a flat map, the frame goes unguided
     np.testing.assert_array_equal(oracle_guided(env, SimpleNamespace(image=image, camera=camera)), image)
+
+
+def test_selfmask_arm_is_attn_at_contrast_one_and_sharper_above() -> None:
+    pytest.importorskip("onnxruntime")
+    from types import SimpleNamespace
+
+    import onnxruntime as ort
+
+    from ata_sim import evaluate
+    from ata_sim.policy import PolicyConfig, preprocess_image, state_vector, tokenize
+    from ata_sim.report import load_reference
+
+    model = REPO / "clients" / "sim" / "models" / "vla_attn.onnx"
+    if not model.is_file():
+        pytest.skip("no shipped model")
+    evaluate._W.clear()
+    evaluate._W["model"] = str(model)
+    rng = np.random.default_rng(4)
+    obs = SimpleNamespace(image=rng.integers(0, 256, (64, 64, 3), dtype=np.uint8), instruction="pick up the red cube",
+                          eef_pos=np.array([0.0, 0.0, 0.2]), gripper=np.array([1.0]))
+    cfg, ref = PolicyConfig(), load_reference(REPO)
+    sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
+    att = sess.run(["attention"], {"image_front": preprocess_image(obs.image, cfg)[None],
+                                   "instruction": tokenize(obs.instruction)[None],
+                                   "state": state_vector(obs.eef_pos, obs.gripper)[None]})[0]
+    want = ref.guide_with_attention(obs.image, att[0, 2][:, :64].reshape(4, 8, 8)).image
+    np.testing.assert_array_equal(evaluate.self_guided(obs, 2, 1.0), want)
+    sharp = evaluate.self_guided(obs, 2, 4.0).astype(np.float64)
+    soft = want.astype(np.float64)
+    assert np.abs(sharp - 128).mean() < np.abs(soft - 128).mean()  # a higher contrast greys more of the frame
+    evaluate._W.clear()

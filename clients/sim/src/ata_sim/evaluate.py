@@ -20,7 +20,10 @@ probability ``--random-blur-p``), ``attn_star`` (attention at step 0 only, Freq 
 ``ata`` (attention every ``--freq`` calls + action at ``--action-step``). Outside the paper's
 table, ``oracle`` (every ``--freq`` calls) greys the frame on the client with the attention-mask
 formula applied to an ideal map (a Gaussian on the target's patch, from the simulator's
-privileged state): what attention guidance could do if the attention were right. ``--sweep`` adds
+privileged state): what attention guidance could do if the attention were right. ``selfmask``
+(every ``--freq`` calls) does ATTN's masking on the client with the policy's own map at
+``--layer`` (onnxruntime in the worker) and the z-score scaled by ``--contrast`` before the
+sigmoid (at 1 it reproduces the server's ATTN exactly). ``--sweep`` adds
 ATTN over every layer x ``--sweep-freqs`` and ACT over ``--sweep-action-steps``; ``--sweep-ata``
 adds ATA at ``--layer`` over ``--sweep-freqs`` x ``--sweep-action-steps``.
 
@@ -65,7 +68,7 @@ TUNE_SEEDS = 1_000_000
 EVAL_SEEDS = 2_000_000
 ARMS = ("baseline", "blur", "randomblur", "attn_star", "attn", "act", "ata")
 #: Arms outside the paper's table (a diagnostic upper bound; not in the default run).
-EXTRA_ARMS = ("oracle",)
+EXTRA_ARMS = ("oracle", "selfmask")
 CAMERA = "front"
 
 
@@ -82,6 +85,11 @@ class Arm:
     #: server's attention-mask formula applied to an ideal map (a Gaussian on the target's
     #: patch, from the simulator's privileged state) before it is sent; the server does not guide.
     oracle_freq: str = "never"
+    #: Client-side attention guidance with the policy's own map (``--model`` run in the worker by
+    #: onnxruntime) and the z-score multiplied by ``contrast`` before the sigmoid: a probe of
+    #: the mask-contrast lever the server does not have. Uses ``layer``.
+    selfmask_freq: str = "never"
+    contrast: float = 1.0
 
     def overrides(self, seed: int) -> dict[str, Any]:
         """``GuidanceOverrides`` fields for the episode of ``seed`` (random blur is seeded by it)."""
@@ -97,7 +105,7 @@ class Arm:
                 "blur": self.blur.replace(":{seed}", "") if self.blur != "never" else "-"}
 
 
-def make_arm(name: str, layer: int, freq: str, action_step: int, random_blur_p: float) -> Arm:
+def make_arm(name: str, layer: int, freq: str, action_step: int, random_blur_p: float, contrast: float = 1.0) -> Arm:
     """The arm called ``name`` with the given settings (see the module doc)."""
     table = {
         "baseline": Arm("baseline"),
@@ -108,6 +116,7 @@ def make_arm(name: str, layer: int, freq: str, action_step: int, random_blur_p: 
         "act": Arm("act", action_step=action_step),
         "ata": Arm("ata", attention_freq=str(freq), layer=layer, action_step=action_step),
         "oracle": Arm("oracle", oracle_freq=str(freq)),
+        "selfmask": Arm("selfmask", selfmask_freq=str(freq), layer=layer, contrast=contrast),
     }
     if name not in table:
         raise ValueError(f"--arms: unknown arm {name!r}; known: {', '.join(ARMS + EXTRA_ARMS)}")
@@ -120,13 +129,14 @@ def make_arm(name: str, layer: int, freq: str, action_step: int, random_blur_p: 
 _W: dict[str, Any] = {}
 
 
-def _init_worker(address: str, image_size: int) -> None:
+def _init_worker(address: str, image_size: int, model: str = "") -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from ata_client import AtaClient
 
     _W["client"] = AtaClient(address, timeout=30.0)
     _W["envs"] = {}
     _W["image_size"] = image_size
+    _W["model"] = model
 
 
 def _env(suite: str) -> Any:
@@ -181,6 +191,31 @@ def oracle_guided(env: Any, obs: Any, grid: int = 8, sigma_patches: float = 1.0)
         raise RuntimeError(f"oracle mask: {type(e).__name__}: {e}") from None
 
 
+def self_guided(obs: Any, layer: int, contrast: float) -> Any:
+    """``obs.image`` greyed with the policy's own attention at ``layer``, z-score x ``contrast``."""
+    from .policy import PolicyConfig, preprocess_image, state_vector, tokenize
+    from .report import load_reference
+
+    if "session" not in _W:
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1
+        _W["session"] = ort.InferenceSession(_W["model"], opts, providers=["CPUExecutionProvider"])
+        _W.setdefault("reference", load_reference(REPO))
+    cfg, ref = PolicyConfig(), _W["reference"]
+    feed = {"image_front": preprocess_image(obs.image, cfg)[None],
+            "instruction": tokenize(obs.instruction, cfg.instruction_tokens)[None],
+            "state": state_vector(obs.eef_pos, obs.gripper)[None]}
+    attention = _W["session"].run(["attention"], feed)[0]  # [1, layers, heads, seq]
+    psi = attention[0, layer].mean(axis=0)[: cfg.image_tokens].astype(np.float64).reshape(cfg.grid, cfg.grid)
+    if not psi.std() >= ref.STD_EPS:
+        return obs.image
+    z = (psi - psi.mean()) / psi.std()
+    h, w = obs.image.shape[:2]
+    return ref.blend(obs.image, ref.bilinear_upsample(ref.sigmoid(contrast * z), h, w))
+
+
 def run_episode(task: dict[str, Any]) -> dict[str, Any]:
     """One episode through ``ata serve``; ``task``: suite, arm (Arm fields), seed, exec, keep_frames."""
     from ata_client import AtaError, CameraParams, EefPose, Intrinsics, RobotState, Strategy
@@ -205,6 +240,8 @@ def run_episode(task: dict[str, Any]) -> dict[str, Any]:
                 params = CameraParams(Intrinsics(cam.fx, cam.fy, cam.cx, cam.cy), np.asarray(cam.cam_to_world))
                 state = RobotState(eef=EefPose.from_quat_xyzw(obs.eef_pos, obs.eef_quat_xyzw), gripper=obs.gripper)
                 image = oracle_guided(env, obs) if _scheduled(arm.oracle_freq, calls) else obs.image
+                if _scheduled(arm.selfmask_freq, calls):
+                    image = self_guided(obs, arm.layer, arm.contrast)
                 try:
                     actions, rep = ep.act(images={CAMERA: image}, instruction=obs.instruction, state=state,
                                           cameras={CAMERA: params})
@@ -322,7 +359,8 @@ def seed_list(spec: str, count: int) -> list[int]:
 
 def build_arms(args: argparse.Namespace, num_layers: int) -> list[Arm]:
     """The arms of this run (``--arms`` then the sweep)."""
-    arms = [make_arm(a, args.layer, args.freq, args.action_step, args.random_blur_p) for a in args.arms]
+    arms = [make_arm(a, args.layer, args.freq, args.action_step, args.random_blur_p, args.contrast)
+            for a in args.arms]
     if args.sweep:
         for layer in range(num_layers):
             for f in args.sweep_freqs:
@@ -375,6 +413,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--freq", default="5", help="attention frequency of attn/ata, in calls (or once)")
     ap.add_argument("--action-step", type=int, default=0, help="call i_act of the action cone (act/ata)")
     ap.add_argument("--random-blur-p", type=float, default=0.1)
+    ap.add_argument("--contrast", type=float, default=1.0, help="z-score factor of the selfmask arm")
     ap.add_argument("--exec", type=int, default=2, help="actions executed from each chunk")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--pictures", type=int, default=3, help="guided frames per arm picture (0: none)")
@@ -437,7 +476,7 @@ def main(argv: list[str] | None = None) -> int:
         results: list[dict[str, Any]] = []
         ctx = get_context("spawn")
         with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(address, args.image_size)) as pool:
+                                 initargs=(address, args.image_size, str(args.model))) as pool:
             pending: set[Future[dict[str, Any]]] = {pool.submit(run_episode, t) for t in tasks}
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
