@@ -15,15 +15,16 @@ use pb::policy_backend_client::PolicyBackendClient;
 /// The plaintext HTTP/2 transport: hyper's pooled client directly.
 type PlainTransport = hyper_util::client::legacy::Client<HttpConnector, tonic::body::Body>;
 
-/// The transport under the generated client: hyper's pooled client for plaintext, a tonic
-/// channel (rustls over [`crate::net::Connector`]) for TLS.
+/// The transport under the generated client: hyper's pooled client for plaintext TCP, a tonic
+/// channel for TLS (rustls over [`crate::net::Connector`]) and for Unix-domain sockets
+/// ([`crate::net::UnixConnector`]).
 // The plaintext client is the hot path and was this size before; boxing it would add an
 // indirection per call for no gain.
 #[allow(clippy::large_enum_variant)]
 #[derive(Clone)]
 enum Transport {
     Plain(PlainTransport),
-    Tls(tonic::transport::Channel),
+    Channel(tonic::transport::Channel),
 }
 
 type BoxError = Box<dyn std::error::Error + Send + Sync>;
@@ -40,7 +41,7 @@ impl tonic::codegen::Service<Req> for Transport {
             Self::Plain(c) => {
                 tonic::codegen::Service::<Req>::poll_ready(c, cx).map_err(BoxError::from)
             }
-            Self::Tls(c) => {
+            Self::Channel(c) => {
                 tonic::codegen::Service::<Req>::poll_ready(c, cx).map_err(BoxError::from)
             }
         }
@@ -52,7 +53,7 @@ impl tonic::codegen::Service<Req> for Transport {
                 let f = tonic::codegen::Service::call(c, request);
                 Box::pin(async move { Ok(f.await?.map(tonic::body::Body::new)) })
             }
-            Self::Tls(c) => {
+            Self::Channel(c) => {
                 let f = tonic::codegen::Service::call(c, request);
                 Box::pin(async move { Ok(f.await?) })
             }
@@ -147,9 +148,13 @@ impl std::fmt::Debug for GrpcBackend {
 }
 
 impl GrpcBackend {
-    /// A backend at `target` (`http://host:port`, `https://host:port` for TLS, or
-    /// `host:port`). Does not connect yet.
+    /// A backend at `target` (`http://host:port`, `https://host:port` for TLS, `host:port`,
+    /// or `unix:///path/to.sock` for a co-located server on a Unix-domain socket). Does not
+    /// connect yet.
     pub fn connect_lazy(target: &str, options: GrpcBackendOptions) -> Result<Self, BackendError> {
+        if let Some(path) = crate::net::unix_path(target) {
+            return Self::unix(target, path, options);
+        }
         let uri = match target.strip_prefix("grpc+tls://") {
             Some(rest) => format!("https://{rest}"),
             None if target.contains("://") => target.to_string(),
@@ -159,7 +164,7 @@ impl GrpcBackend {
             .parse()
             .map_err(|e| BackendError::Internal(format!("backend address {target:?}: {e}")))?;
         if origin.scheme_str() == Some("https") {
-            let transport = Transport::Tls(tls_channel(&origin, &options)?);
+            let transport = Transport::Channel(tls_channel(&origin, &options)?);
             let client = PolicyBackendClient::with_origin(transport, origin)
                 .max_decoding_message_size(options.max_message_bytes)
                 .max_encoding_message_size(options.max_message_bytes);
@@ -186,6 +191,45 @@ impl GrpcBackend {
             .max_decoding_message_size(options.max_message_bytes)
             .max_encoding_message_size(options.max_message_bytes);
         Ok(Self { client, options, target: uri })
+    }
+
+    /// A plaintext HTTP/2 channel over the Unix-domain socket at `path` (`:authority`
+    /// `localhost`); reconnects on the next call after the server went away.
+    #[cfg(unix)]
+    fn unix(
+        target: &str,
+        path: std::path::PathBuf,
+        options: GrpcBackendOptions,
+    ) -> Result<Self, BackendError> {
+        if path.as_os_str().is_empty() {
+            return Err(BackendError::Internal(format!(
+                "backend address {target:?}: no socket path (expected unix:///path/to.sock)"
+            )));
+        }
+        let origin = tonic::transport::Uri::from_static("http://localhost");
+        let endpoint = tonic::transport::Endpoint::from(origin.clone())
+            .initial_stream_window_size(HTTP2_WINDOW)
+            .initial_connection_window_size(HTTP2_WINDOW * 2)
+            .max_frame_size(HTTP2_MAX_FRAME)
+            .http2_keep_alive_interval(Duration::from_secs(30))
+            .keep_alive_while_idle(true);
+        let connector = crate::net::UnixConnector::new(path.clone(), options.connect_timeout);
+        let transport = Transport::Channel(endpoint.connect_with_connector_lazy(connector));
+        let client = PolicyBackendClient::with_origin(transport, origin)
+            .max_decoding_message_size(options.max_message_bytes)
+            .max_encoding_message_size(options.max_message_bytes);
+        Ok(Self { client, options, target: format!("unix://{}", path.display()) })
+    }
+
+    #[cfg(not(unix))]
+    fn unix(
+        target: &str,
+        _path: std::path::PathBuf,
+        _options: GrpcBackendOptions,
+    ) -> Result<Self, BackendError> {
+        Err(BackendError::Internal(format!(
+            "backend address {target:?}: Unix-domain sockets need a Unix system"
+        )))
     }
 
     /// The target URI.

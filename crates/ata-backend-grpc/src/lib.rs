@@ -3,9 +3,11 @@
 //! - [`GrpcBackend`]: a [`Backend`](ata_backend_core::Backend) that calls a remote
 //!   `ata.v1.PolicyBackend` with per-call deadlines, automatic reconnection (hyper's pooled
 //!   HTTP/2 client opens a new connection on the next call after one is lost) and bounded
-//!   retries with exponential backoff on UNAVAILABLE.
-//! - [`BackendService`] / [`serve_backend`]: serves any `Backend` as `ata.v1.PolicyBackend`
-//!   (how the mock runs as a standalone process).
+//!   retries with exponential backoff on UNAVAILABLE; `unix:///path` targets a co-located
+//!   server on a Unix-domain socket.
+//! - [`BackendService`] / [`serve_backend`] (TCP) / `serve_backend_unix` (Unix-domain
+//!   socket): serves any `Backend` as `ata.v1.PolicyBackend` (how the mock runs as a
+//!   standalone process).
 //! - [`convert`]: wire ↔ domain conversions and input validation shared with the middleware.
 
 mod client;
@@ -17,6 +19,8 @@ mod status;
 
 pub use client::{BackendTls, GrpcBackend, GrpcBackendOptions};
 pub use convert::DecodeLimits;
+#[cfg(unix)]
+pub use server::serve_backend_unix;
 pub use server::{BackendService, policy_backend_server, serve_backend};
 pub use status::{error_to_status, status_to_error};
 

@@ -114,6 +114,30 @@ pub async fn serve_backend(
         .await
 }
 
+/// [`serve_backend`] on a Unix-domain socket (see [`crate::net::bind_unix`]), for a policy
+/// server on the same host as the middleware (`--backend unix:///path/to.sock`): no TCP/IP
+/// stack between them. The socket file is removed when serving ends.
+#[cfg(unix)]
+pub async fn serve_backend_unix(
+    listener: tokio::net::UnixListener,
+    backend: Arc<dyn Backend>,
+    limits: DecodeLimits,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<(), tonic::transport::Error> {
+    let path = listener.local_addr().ok().and_then(|a| a.as_pathname().map(|p| p.to_path_buf()));
+    use tokio_stream::StreamExt;
+    let incoming = tokio_stream::wrappers::UnixListenerStream::new(listener)
+        .map(|stream| stream.inspect(crate::net::unix_buffers));
+    let result = server_builder()
+        .add_service(policy_backend_server(backend, limits))
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await;
+    if let Some(path) = path {
+        let _ = std::fs::remove_file(path);
+    }
+    result
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -171,5 +195,55 @@ mod tests {
         // Server gone: UNAVAILABLE after the bounded retries.
         let err = remote.info().await.unwrap_err();
         assert!(err.is_retryable(), "{err}");
+    }
+
+    #[cfg(unix)]
+    #[tokio::test]
+    async fn mock_over_a_unix_socket_and_a_missing_socket_names_its_path() {
+        let dir = std::env::temp_dir().join(format!("ata-uds-unit-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("policy.sock");
+        let mock = Arc::new(MockBackend::default());
+        let listener = crate::net::bind_unix(&path).unwrap();
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(serve_backend_unix(
+            listener,
+            mock.clone(),
+            DecodeLimits::default(),
+            async {
+                let _ = rx.await;
+            },
+        ));
+        let target = format!("unix://{}", path.display());
+        let options = GrpcBackendOptions { retries: 0, ..GrpcBackendOptions::default() };
+        let remote = GrpcBackend::connect_lazy(&target, options.clone()).unwrap();
+        assert_eq!(remote.target(), target);
+        assert_eq!(remote.info().await.unwrap(), mock.info().await.unwrap());
+        let obs = Observation {
+            cameras: vec![CameraInput {
+                name: "agentview".into(),
+                image: RgbImage::new(224, 224, vec![9u8; 224 * 224 * 3]).unwrap(),
+                camera: None,
+            }],
+            instruction: "go".into(),
+            ..Default::default()
+        };
+        let ctx = CallContext { episode_id: "e".into(), step: 1 };
+        let req = PredictRequest { observation: &obs, context: &ctx };
+        assert_eq!(remote.predict(req).await.unwrap(), mock.predict(req).await.unwrap());
+        tx.send(()).unwrap();
+        server.await.unwrap().unwrap();
+        assert!(!path.exists(), "the socket file is removed when serving ends");
+        // Nothing at the path: UNAVAILABLE, and the message names the path.
+        let gone = GrpcBackend::connect_lazy(&format!("unix:{}", path.display()), options).unwrap();
+        let err = gone.predict(req).await.unwrap_err();
+        assert!(matches!(err, ata_backend_core::BackendError::Unavailable(_)), "{err}");
+        assert!(err.to_string().contains(&path.display().to_string()), "{err}");
+        // A regular file at the path is never replaced by bind_unix.
+        std::fs::write(&path, b"not a socket").unwrap();
+        let e = crate::net::bind_unix(&path).unwrap_err();
+        assert!(e.to_string().contains("not a socket"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(GrpcBackend::connect_lazy("unix:", GrpcBackendOptions::default()).is_err());
     }
 }

@@ -2,11 +2,15 @@
 //!
 //! 1. Added latency of an unguided step (224×224 raw frame, loopback, p50/p99). The mock
 //!    policy is served as `ata.v1.PolicyBackend`; the policy server and the middleware each
-//!    run on their own tokio runtime (as separate processes would), the client on a
-//!    current-thread runtime. Baseline: the client calls `PolicyBackend.Predict` directly.
-//!    (a) proxy: `AtaService.Act` on a middleware that forwards to that same server (one more
-//!    gRPC hop); (b) embedded: `AtaService.Act` on a middleware running the same mock policy
-//!    in-process (the deployment of the embedded ONNX backend). Added = path − baseline.
+//!    run on their own tokio runtime (as separate processes would, built like `ata serve`
+//!    builds its own), the client on a current-thread runtime. Baseline: the client calls
+//!    `PolicyBackend.Predict` directly. (a) proxy: `AtaService.Act` on a middleware that
+//!    forwards to that same server (one more gRPC hop); (b) embedded: `AtaService.Act` on a
+//!    middleware running the same mock policy in-process (the deployment of the embedded ONNX
+//!    backend); (c) proxy over UDS: the middleware reaches the same policy server on a
+//!    Unix-domain socket (`--backend unix:///path`, a co-located policy process), the client
+//!    still reaches the middleware over TCP; the direct-over-UDS baseline is printed too.
+//!    Added = path − baseline.
 //! 2. Guided-step throughput: 64 concurrent episodes, attention guidance on every step
 //!    (probe + mask + blend) plus the action cone on step 0, with the in-process mock policy,
 //!    the 64 clients in the same process.
@@ -87,6 +91,18 @@ async fn channel(addr: std::net::SocketAddr) -> Channel {
     ata_backend_grpc::channel(Endpoint::from_shared(format!("http://{addr}")).unwrap())
 }
 
+/// A client channel to the policy server's Unix-domain socket (same HTTP/2 settings).
+fn unix_channel(path: &std::path::Path) -> Channel {
+    Endpoint::from_static("http://localhost")
+        .initial_stream_window_size(ata_backend_grpc::HTTP2_WINDOW)
+        .initial_connection_window_size(ata_backend_grpc::HTTP2_WINDOW * 2)
+        .max_frame_size(ata_backend_grpc::HTTP2_MAX_FRAME)
+        .connect_with_connector_lazy(ata_backend_grpc::net::UnixConnector::new(
+            path.to_path_buf(),
+            Duration::from_secs(1),
+        ))
+}
+
 fn percentile(sorted: &[Duration], p: f64) -> Duration {
     let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
     sorted[i.min(sorted.len() - 1)]
@@ -109,15 +125,6 @@ fn bench_config() -> Config {
         c.view_listen = "127.0.0.1:0".into();
     }
     c
-}
-
-/// A runtime on its own threads, standing in for a separate process.
-fn role_runtime(threads: usize) -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(threads)
-        .enable_all()
-        .build()
-        .unwrap()
 }
 
 struct Series(Vec<Duration>);
@@ -145,11 +152,14 @@ impl Series {
 }
 
 /// Unguided-step latency. The policy server and the middleware each run on their own runtime
-/// (as separate processes would); the client is a current-thread runtime.
+/// (as separate processes would, built by [`ata_server::server_runtime`] as `ata serve` and
+/// `ata mock-backend` build theirs); the client is a current-thread runtime. The policy server
+/// listens on TCP and on a Unix-domain socket; the client always reaches the middleware over
+/// TCP.
 fn latency(samples: usize, threads: usize) {
-    let backend_rt = role_runtime(threads);
-    let middleware_rt = role_runtime(threads);
-    // The policy server, on loopback.
+    let backend_rt = ata_server::server_runtime(Some(threads)).unwrap();
+    let middleware_rt = ata_server::server_runtime(Some(threads)).unwrap();
+    // The policy server, on loopback TCP and on a Unix-domain socket.
     let mock: Arc<dyn Backend> = Arc::new(MockBackend::default());
     let listener = backend_rt
         .block_on(async { ata_backend_grpc::net::bind("127.0.0.1:0".parse().unwrap()) })
@@ -157,27 +167,44 @@ fn latency(samples: usize, threads: usize) {
     let backend_addr = listener.local_addr().unwrap();
     backend_rt.spawn(serve_backend(
         listener,
-        mock,
+        Arc::clone(&mock),
         DecodeLimits::default(),
         std::future::pending(),
     ));
-    // (a) the middleware as a proxy in front of that server; (b) the middleware with the same
-    // policy embedded (the in-process backend, as the ONNX backend will run). Both unguided.
-    let (proxy, embedded) = middleware_rt.block_on(async {
-        let remote = GrpcBackend::connect_lazy(
-            &format!("http://{backend_addr}"),
-            GrpcBackendOptions::default(),
-        )
-        .unwrap();
-        let proxy = ata_server::start(bench_config(), Arc::new(remote)).await.unwrap();
+    let dir = std::env::temp_dir().join(format!("ata-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let socket = dir.join("policy.sock");
+    let unix_listener =
+        backend_rt.block_on(async { ata_backend_grpc::net::bind_unix(&socket) }).unwrap();
+    let (stop_unix, unix_stopped) = tokio::sync::oneshot::channel::<()>();
+    let unix_server = backend_rt.spawn(ata_backend_grpc::serve_backend_unix(
+        unix_listener,
+        mock,
+        DecodeLimits::default(),
+        async {
+            let _ = unix_stopped.await;
+        },
+    ));
+    let unix_target = format!("unix://{}", socket.display());
+    // (a) the middleware as a proxy in front of that server (TCP, then UDS); (b) the
+    // middleware with the same policy embedded (the in-process backend, as the ONNX backend
+    // runs). All unguided.
+    let (proxy, proxy_uds, embedded) = middleware_rt.block_on(async {
+        let options = GrpcBackendOptions::default;
+        let remote = GrpcBackend::connect_lazy(&format!("http://{backend_addr}"), options());
+        let proxy = ata_server::start(bench_config(), Arc::new(remote.unwrap())).await.unwrap();
+        let remote_uds = GrpcBackend::connect_lazy(&unix_target, options()).unwrap();
+        let proxy_uds = ata_server::start(bench_config(), Arc::new(remote_uds)).await.unwrap();
         let embedded =
             ata_server::start(bench_config(), Arc::new(MockBackend::default())).await.unwrap();
-        (proxy, embedded)
+        (proxy, proxy_uds, embedded)
     });
     let client_rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-    let (info, direct, through_proxy, through_embedded) = client_rt.block_on(async {
+    let s = client_rt.block_on(async {
         let mut direct = PolicyBackendClient::new(channel(backend_addr).await);
+        let mut direct_uds = PolicyBackendClient::new(unix_channel(&socket));
         let mut proxy_client = AtaServiceClient::new(channel(proxy.addr).await);
+        let mut proxy_uds_client = AtaServiceClient::new(channel(proxy_uds.addr).await);
         let mut embedded_client = AtaServiceClient::new(channel(embedded.addr).await);
         let data = frame(1);
         let predict = |step: u64| pb::PredictRequest {
@@ -192,27 +219,43 @@ fn latency(samples: usize, threads: usize) {
         // Warm up, then interleave the paths so drift and neighbours hit all alike.
         for i in 0..300 {
             direct.predict(predict(i)).await.unwrap();
+            direct_uds.predict(predict(i)).await.unwrap();
             proxy_client.act(act(i)).await.unwrap();
+            proxy_uds_client.act(act(i)).await.unwrap();
             embedded_client.act(act(i)).await.unwrap();
         }
-        let (mut a, mut b, mut c, mut d) = (vec![], vec![], vec![], vec![]);
+        // The middleware's own backend round trip, as it reports it.
+        let inner = |r: &pb::ActResponse| {
+            Duration::from_micros(r.guidance.as_ref().unwrap().timings.unwrap().predict_us)
+        };
+        let mut s: [Vec<Duration>; 8] = Default::default();
         for i in 0..samples as u64 {
             let t = Instant::now();
             direct.info(pb::InfoRequest {}).await.unwrap();
-            a.push(t.elapsed());
+            s[0].push(t.elapsed());
             let t = Instant::now();
             direct.predict(predict(i)).await.unwrap();
-            b.push(t.elapsed());
+            s[1].push(t.elapsed());
             let t = Instant::now();
             let r = proxy_client.act(act(i)).await.unwrap().into_inner();
-            c.push(t.elapsed());
+            s[2].push(t.elapsed());
+            s[5].push(inner(&r));
             assert!(r.guidance.unwrap().strategies.is_empty());
             let t = Instant::now();
             embedded_client.act(act(i)).await.unwrap();
-            d.push(t.elapsed());
+            s[3].push(t.elapsed());
+            let t = Instant::now();
+            direct_uds.predict(predict(i)).await.unwrap();
+            s[4].push(t.elapsed());
+            let t = Instant::now();
+            let r = proxy_uds_client.act(act(i)).await.unwrap().into_inner();
+            s[6].push(t.elapsed());
+            s[7].push(inner(&r));
         }
-        (Series(a), Series(b), Series(c), Series(d))
+        s.map(Series)
     });
+    let [info, direct, through_proxy, through_embedded, direct_uds, inner, proxy_uds_s, inner_uds] =
+        s;
     println!(
         "unguided step, 224x224 RAW_RGB8, loopback, {samples} samples each ({threads} worker threads per server):"
     );
@@ -222,10 +265,23 @@ fn latency(samples: usize, threads: usize) {
     through_embedded.show("middleware, policy embedded: Act");
     through_proxy.added(&direct, "proxy (one more gRPC hop)");
     through_embedded.added(&direct, "embedded (same hop count)");
+    println!(
+        "  co-located policy server on a Unix-domain socket (client -> middleware stays TCP):"
+    );
+    direct_uds.show("direct over UDS: PolicyBackend.Predict");
+    proxy_uds_s.show("middleware proxy over UDS: Act -> Predict");
+    inner.show("inside the proxy: its Predict over TCP");
+    inner_uds.show("inside the proxy: its Predict over UDS");
+    proxy_uds_s.added(&direct, "proxy over UDS (vs direct TCP)");
+    proxy_uds_s.added(&direct_uds, "proxy over UDS (vs direct UDS)");
     middleware_rt.block_on(async {
         proxy.stop().await.unwrap();
+        proxy_uds.stop().await.unwrap();
         embedded.stop().await.unwrap();
     });
+    let _ = stop_unix.send(());
+    backend_rt.block_on(unix_server).unwrap().unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 async fn throughput(episodes: usize, window: Duration) {
@@ -371,11 +427,9 @@ fn main() {
     let threads = env_or("ATA_BENCH_THREADS", 2usize);
     let samples = env_or("ATA_BENCH_SAMPLES", 3000usize);
     let seconds = env_or("ATA_BENCH_SECONDS", 5.0f64);
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(threads)
-        .enable_all()
-        .build()
-        .unwrap();
+    // The throughput series runs the middleware (and its clients) on the runtime `ata serve`
+    // builds.
+    let rt = ata_server::server_runtime(Some(threads)).unwrap();
     println!(
         "ata middleware benchmark ({threads} tokio worker threads, {} CPUs visible)",
         std::thread::available_parallelism().map_or(0, |n| n.get())

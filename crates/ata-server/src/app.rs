@@ -32,6 +32,9 @@ pub struct App {
     pub(crate) shutdown: watch::Receiver<bool>,
     health: HealthReporter,
     backend: RwLock<Option<BackendState>>,
+    /// Why the latest health check failed (named in the UNAVAILABLE answered before the
+    /// backend ever described itself, e.g. a missing `unix:` socket path).
+    last_error: RwLock<Option<String>>,
     overrides: Overrides,
     fixed: Fixed,
 }
@@ -61,6 +64,7 @@ impl App {
             shutdown,
             health,
             backend: RwLock::new(None),
+            last_error: RwLock::new(None),
         }
     }
 
@@ -71,9 +75,11 @@ impl App {
     /// The backend's description and the default guidance, or why they are not available.
     pub(crate) fn current(&self) -> Result<(Arc<BackendInfo>, Arc<Guidance>), ServeError> {
         let Some(state) = self.state() else {
-            return Err(ServeError::Unavailable(
-                "the backend has not answered Info yet; retry shortly".into(),
-            ));
+            let last = self.last_error.read().unwrap_or_else(|p| p.into_inner()).clone();
+            return Err(ServeError::Unavailable(match last {
+                Some(e) => format!("the backend has not answered Info yet; retry shortly ({e})"),
+                None => "the backend has not answered Info yet; retry shortly".into(),
+            }));
         };
         match state.default {
             Ok(g) => Ok((state.info, g)),
@@ -99,6 +105,8 @@ impl App {
                 Err(BackendError::DeadlineExceeded(format!("Info: no answer in {timeout:?}")))
             }
         };
+        *self.last_error.write().unwrap_or_else(|p| p.into_inner()) =
+            answer.as_ref().err().map(ToString::to_string);
         match answer {
             Ok(info) => {
                 let changed = self.state().is_none_or(|s| *s.info != info);

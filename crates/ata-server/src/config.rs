@@ -146,8 +146,8 @@ pub struct Config {
     /// Prometheus `/metrics` HTTP listen address; empty or `off` disables it.
     pub metrics_listen: String,
     /// `mock` (built-in), a remote PolicyBackend (`grpc://host:port` / `http://host:port`, or
-    /// over TLS `grpc+tls://host:port` / `https://host:port`) or an embedded ONNX policy
-    /// (`onnx:PATH`).
+    /// over TLS `grpc+tls://host:port` / `https://host:port`, or a co-located one on a
+    /// Unix-domain socket `unix:///path/to.sock`) or an embedded ONNX policy (`onnx:PATH`).
     pub backend: String,
     /// Several endpoints of the same policy used as one pool (client-side load balancing,
     /// ejection, failover; see `[pool]`); when non-empty, `backend` must stay `mock`.
@@ -257,6 +257,7 @@ pub struct ServeArgs {
     #[arg(long, env = "ATA_METRICS_LISTEN")]
     pub metrics_listen: Option<String>,
     /// Policy backend: `mock`, `grpc://host:port` for a remote ata.v1.PolicyBackend,
+    /// `unix:///path/to.sock` for one on this host's Unix-domain socket,
     /// `pool:grpc://a:1,grpc://b:2` for several of them (load balancing, failover),
     /// `dns://name:port` for every address a name resolves to, or `onnx:PATH` for an ONNX
     /// policy run in-process.
@@ -572,7 +573,7 @@ pub enum BackendSpec {
 
 impl BackendSpec {
     /// Parses `mock`, `grpc://host:port`, `http://host:port`, `grpc+tls://host:port`,
-    /// `https://host:port`, `onnx:PATH`.
+    /// `https://host:port`, `unix:///path/to.sock`, `onnx:PATH`.
     pub fn parse(text: &str) -> anyhow::Result<Self> {
         let t = text.trim();
         if t == "mock" {
@@ -585,6 +586,13 @@ impl BackendSpec {
             return Ok(Self::Grpc(format!("https://{rest}")));
         }
         if t.starts_with("http://") || t.starts_with("https://") {
+            return Ok(Self::Grpc(t.to_string()));
+        }
+        // A co-located policy server on a Unix-domain socket: `unix:///path/to.sock`.
+        if let Some(path) = ata_backend_grpc::net::unix_path(t) {
+            if path.as_os_str().is_empty() {
+                bail!("backend: {t:?}: expected unix:///path/to.sock");
+            }
             return Ok(Self::Grpc(t.to_string()));
         }
         for (scheme, tls) in [("dns://", false), ("dns+tls://", true)] {
@@ -609,7 +617,8 @@ impl BackendSpec {
         }
         bail!(
             "backend: must be `mock`, `grpc://host:port`, `grpc+tls://host:port`, \
-             `dns://host:port`, `pool:grpc://host:port,...` or `onnx:PATH`, got {t:?}"
+             `unix:///path/to.sock`, `dns://host:port`, `pool:grpc://host:port,...` or \
+             `onnx:PATH`, got {t:?}"
         )
     }
 
@@ -750,6 +759,11 @@ mod tests {
             BackendSpec::parse("grpc+tls://h:1").unwrap(),
             BackendSpec::Grpc("https://h:1".into())
         );
+        assert_eq!(
+            BackendSpec::parse("unix:///run/p.sock").unwrap(),
+            BackendSpec::Grpc("unix:///run/p.sock".into())
+        );
+        assert!(BackendSpec::parse("unix:").unwrap_err().to_string().contains("unix:///"));
         c = Config { tls_cert: Some("c.pem".into()), ..Config::default() };
         assert!(c.validate().unwrap_err().to_string().contains("tls_key"));
         c = Config { max_cameras: 0, ..Config::default() };

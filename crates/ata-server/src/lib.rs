@@ -20,5 +20,5 @@ pub use config::{Config, ServeArgs};
 pub use error::ServeError;
 pub use run::{
     MockBackendArgs, RunningServer, backend_from_config, init_tracing, mock_backend, serve,
-    shutdown_signal, start,
+    server_runtime, shutdown_signal, start,
 };

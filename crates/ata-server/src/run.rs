@@ -393,7 +393,20 @@ pub async fn shutdown_signal() {
 }
 
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
+    Ok(server_runtime(None)?)
+}
+
+/// The tokio runtime `ata serve` (and `ata mock-backend`) runs on: multi-threaded, one worker
+/// per CPU unless `worker_threads` says otherwise (the benchmark builds its middleware with
+/// this too, so it measures what ships). Tokio's default scheduler settings measured best
+/// (`event_interval`, `global_queue_interval` and a single worker made no difference or
+/// were slower in `benches/middleware.rs` on 2 vCPUs).
+pub fn server_runtime(worker_threads: Option<usize>) -> std::io::Result<tokio::runtime::Runtime> {
+    let mut builder = tokio::runtime::Builder::new_multi_thread();
+    if let Some(n) = worker_threads {
+        builder.worker_threads(n.max(1));
+    }
+    builder.enable_all().build()
 }
 
 /// `ata serve`: loads the configuration, serves until SIGINT/SIGTERM, drains, exits. Prints
@@ -446,6 +459,10 @@ pub struct MockBackendArgs {
     /// Serve without the attention probe (answers UNIMPLEMENTED).
     #[arg(long)]
     pub no_attention: bool,
+    /// Serve on this Unix-domain socket instead of `--listen` (for a middleware on the same
+    /// host: `ata serve --backend unix:///PATH`). A stale socket file is replaced.
+    #[arg(long, env = "ATA_MOCK_UNIX")]
+    pub unix: Option<std::path::PathBuf>,
 }
 
 /// Runs the standalone mock backend until SIGINT/SIGTERM. Prints `listening on ADDR` on
@@ -453,15 +470,35 @@ pub struct MockBackendArgs {
 pub fn mock_backend(args: MockBackendArgs) -> anyhow::Result<()> {
     init_tracing(LogFormat::Text, "info")?;
     runtime()?.block_on(async move {
-        let listener = ata_backend_grpc::net::bind(args.listen)
-            .with_context(|| format!("binding {}", args.listen))?;
-        let addr = listener.local_addr()?;
         let config = MockConfig {
             predict_latency: Duration::from_micros(args.predict_latency_us),
             attention_latency: Duration::from_micros(args.attention_latency_us),
             supports_attention: !args.no_attention,
             ..MockConfig::default()
         };
+        #[cfg(unix)]
+        if let Some(path) = &args.unix {
+            let listener = ata_backend_grpc::net::bind_unix(path)
+                .with_context(|| format!("--unix {}", path.display()))?;
+            println!("listening on unix://{}", path.display());
+            use std::io::Write;
+            std::io::stdout().flush()?;
+            return ata_backend_grpc::serve_backend_unix(
+                listener,
+                Arc::new(MockBackend::new(config)),
+                DecodeLimits::default(),
+                shutdown_signal(),
+            )
+            .await
+            .context("mock backend server failed");
+        }
+        #[cfg(not(unix))]
+        if args.unix.is_some() {
+            anyhow::bail!("--unix: Unix-domain sockets need a Unix system");
+        }
+        let listener = ata_backend_grpc::net::bind(args.listen)
+            .with_context(|| format!("binding {}", args.listen))?;
+        let addr = listener.local_addr()?;
         println!("listening on {addr}");
         use std::io::Write;
         std::io::stdout().flush()?;

@@ -276,7 +276,10 @@ class BackendServer:
 
     @property
     def target(self) -> str:
-        """``host:port`` to pass to ``ata serve --backend grpc://...``."""
+        """``host:port`` to pass to ``ata serve --backend grpc://...``, or the ``unix:`` address
+        itself (``ata serve --backend unix:///path/to.sock``) when serving on a Unix socket."""
+        if self.address.startswith("unix:"):
+            return self.address
         host = self.address.rsplit(":", 1)[0]
         return f"{host}:{self.port}"
 

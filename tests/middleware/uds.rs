@@ -1,0 +1,200 @@
+//! A co-located policy server on a Unix-domain socket: the mock backend (a real process,
+//! `--unix PATH`) and `ata serve --backend unix:///PATH` (a real process). A whole guided
+//! episode goes through; every action chunk is the one the mock computes for the core's
+//! guided frame. Then the errors: with nothing at the socket path the middleware answers
+//! UNAVAILABLE naming the path; after the backend is killed, UNAVAILABLE too, and once it is
+//! restarted on the same path (over its stale socket file) the middleware serves again.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+
+use ata_tests::*;
+use tonic::Code;
+use tonic_health::pb::health_check_response::ServingStatus;
+
+const MOCK_BIN: &str = env!("CARGO_BIN_EXE_ata-test-mock-backend");
+const SERVE_BIN: &str = env!("CARGO_BIN_EXE_ata-test-serve");
+
+/// A child process that printed `listening on WHERE`; SIGKILLed on drop.
+struct Proc {
+    child: Child,
+    /// What followed `listening on `.
+    at: String,
+}
+
+impl Proc {
+    fn spawn(name: &str, binary: &str, args: &[String]) -> Self {
+        let mut child = Command::new(binary)
+            .args(args)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawning {name} ({binary}): {e}"));
+        let mut stdout = BufReader::new(child.stdout.take().unwrap());
+        let mut line = String::new();
+        stdout.read_line(&mut line).unwrap();
+        let at = line
+            .trim()
+            .strip_prefix("listening on ")
+            .unwrap_or_else(|| panic!("{name} said {line:?}"))
+            .to_string();
+        // Keep draining what it prints next: a closed pipe would fail its later writes.
+        std::thread::spawn(move || std::io::copy(&mut stdout, &mut std::io::sink()));
+        Self { child, at }
+    }
+
+    fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// `ata serve` in front of `backend`, unguided by default.
+fn serve(backend: &str) -> Proc {
+    let args: Vec<String> = [
+        "--backend",
+        backend,
+        "--listen",
+        "127.0.0.1:0",
+        "--metrics-listen",
+        "off",
+        "--preset",
+        "none",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    Proc::spawn("ata serve", SERVE_BIN, &args)
+}
+
+async fn client(serve: &Proc) -> Client {
+    let addr: SocketAddr = serve.at.parse().unwrap();
+    AtaServiceClient::new(connect(addr).await)
+}
+
+fn unix_uri(path: &Path) -> String {
+    format!("unix://{}", path.display())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_guided_episode_through_a_unix_socket_backend() {
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("policy.sock");
+    let mut backend =
+        Proc::spawn("mock backend", MOCK_BIN, &["--unix".into(), socket.display().to_string()]);
+    assert_eq!(backend.at, unix_uri(&socket));
+    let middleware = serve(&unix_uri(&socket));
+    let mut client = client(&middleware).await;
+    wait_health(&connect(middleware.at.parse().unwrap()).await, "", ServingStatus::Serving).await;
+
+    // Attention on every 3rd step, the action cone on step 4, on the overhead camera.
+    let overrides = pb::GuidanceOverrides {
+        attention_freq: Some("3".into()),
+        action_step: Some(4),
+        cameras: Some(pb::CameraList { names: vec!["agentview".into()] }),
+        ..Default::default()
+    };
+    let started = client
+        .start_episode(pb::StartEpisodeRequest { overrides: Some(overrides) })
+        .await
+        .unwrap()
+        .into_inner();
+    let mock = mock();
+    for step in 0..8u64 {
+        let sent = observation(step as u8);
+        let reply = client
+            .act(pb::ActRequest {
+                episode_id: started.episode_id.clone(),
+                observation: Some(sent.clone()),
+                ..Default::default()
+            })
+            .await
+            .unwrap_or_else(|s| panic!("step {step}: {s}"))
+            .into_inner();
+        let report = reply.guidance.unwrap();
+        assert_eq!(report.step, step);
+        let (attention, action) = (step % 3 == 0, step == 4);
+        assert_eq!((report.attention_scheduled, report.action_scheduled), (attention, action));
+        let applied = |s: pb::Strategy| {
+            report
+                .strategies
+                .iter()
+                .any(|r| r.strategy == s as i32 && r.outcome == pb::Outcome::Applied as i32)
+        };
+        assert_eq!(applied(pb::Strategy::Attention), attention, "step {step}");
+        assert_eq!(applied(pb::Strategy::Action), action, "step {step}");
+        // The actions are the mock's for the frame the guidance core computes: the guided
+        // frame crossed the socket intact.
+        let obs = decode(&sent);
+        let cone = default_cone();
+        let guided = expected_frame(&mock, &obs, "agentview", attention, action.then_some(&cone));
+        let expected = expected_actions(&with_frame(&obs, "agentview", guided));
+        assert_eq!(reply.actions.unwrap().values, expected, "step {step}: actions");
+    }
+    client.end_episode(pb::EndEpisodeRequest { episode_id: started.episode_id }).await.unwrap();
+
+    // The policy server dies: UNAVAILABLE (after the middleware's bounded retries).
+    backend.kill();
+    let err = client
+        .act(pb::ActRequest {
+            observation: Some(observation(1)),
+            step: Some(0),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unavailable, "{err}");
+
+    // Restarted on the same path (the killed server left its socket file behind): the
+    // middleware reconnects and serves again.
+    let _backend =
+        Proc::spawn("mock backend", MOCK_BIN, &["--unix".into(), socket.display().to_string()]);
+    wait_health(&connect(middleware.at.parse().unwrap()).await, "", ServingStatus::Serving).await;
+    let sent = observation(9);
+    let reply = client
+        .act(pb::ActRequest {
+            observation: Some(sent.clone()),
+            step: Some(1),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(reply.actions.unwrap().values, expected_actions(&decode(&sent)));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_missing_socket_is_unavailable_naming_the_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("nobody-listens-here.sock");
+    let middleware = serve(&unix_uri(&socket));
+    let mut client = client(&middleware).await;
+    let channel = connect(middleware.at.parse().unwrap()).await;
+    assert_eq!(health(&channel, "").await, Some(ServingStatus::NotServing));
+    let err = client
+        .act(pb::ActRequest {
+            observation: Some(observation(2)),
+            step: Some(0),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unavailable, "{err}");
+    let path = socket.display().to_string();
+    assert!(err.message().contains(&path), "{:?} does not name {path}", err.message());
+    // A bad `unix:` address is refused at start-up, naming the setting.
+    let out = Command::new(SERVE_BIN).args(["--backend", "unix:"]).output().unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("backend") && stderr.contains("unix:///"), "{stderr}");
+}
