@@ -6,7 +6,6 @@
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use ata_tests::*;
 use tonic::Code;
@@ -25,26 +24,11 @@ async fn mtls_backend(
     server_key: &str,
     client_ca: &str,
 ) -> (SocketAddr, tokio::sync::oneshot::Sender<()>) {
-    let backend = Arc::new(ata_backend_mock::MockBackend::new(Default::default()));
-    let listener = ata_backend_grpc::net::bind("127.0.0.1:0".parse().unwrap()).unwrap();
-    let addr = listener.local_addr().unwrap();
     let tls = ServerTlsConfig::new()
         .identity(Identity::from_pem(server_cert, server_key))
         .client_ca_root(Certificate::from_pem(client_ca))
         .client_auth_optional(false);
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    tokio::spawn(
-        ata_backend_grpc::server_builder()
-            .tls_config(tls)
-            .unwrap()
-            .add_service(ata_backend_grpc::policy_backend_server(
-                backend,
-                ata_backend_grpc::DecodeLimits::default(),
-            ))
-            .serve_with_incoming_shutdown(ata_backend_grpc::incoming(listener), async {
-                let _ = stop_rx.await;
-            }),
-    );
+    let (addr, stop_tx, _served) = serve_mock_backend_tls(tls);
     (addr, stop_tx)
 }
 

@@ -6,9 +6,7 @@
 //! the core's guided frame: no step lost, repeated out of schedule or guided wrongly.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
-use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
@@ -21,45 +19,6 @@ const STEPS: u64 = 24;
 /// Completed steps (all episodes) after which replica A is killed, then backend 1.
 const KILL_REPLICA_AT: u64 = EPISODES * STEPS / 3;
 const KILL_BACKEND_AT: u64 = EPISODES * STEPS * 2 / 3;
-
-/// A child process that printed `listening on ADDR`; SIGKILLed on drop.
-struct Proc {
-    child: Child,
-    name: &'static str,
-}
-
-impl Proc {
-    fn spawn(name: &'static str, binary: &str, args: &[String]) -> Self {
-        let mut child = Command::new(binary)
-            .args(args)
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .unwrap_or_else(|e| panic!("spawning {name} ({binary}): {e}"));
-        let mut stdout = BufReader::new(child.stdout.take().unwrap());
-        let mut line = String::new();
-        stdout.read_line(&mut line).unwrap();
-        assert!(line.starts_with("listening on"), "{name} said {line:?}");
-        // Keep reading what it prints next (metrics address, ...): a closed pipe would make
-        // its later writes fail.
-        std::thread::spawn(move || std::io::copy(&mut stdout, &mut std::io::sink()));
-        Self { child, name }
-    }
-
-    fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-        eprintln!("killed {}", self.name);
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
 
 /// Episode `e`'s schedule: Freq 3..5, layer, i_act spread over the run.
 fn schedule(e: u64) -> (u64, u32, u64) {
@@ -162,9 +121,9 @@ async fn episodes_survive_a_replica_and_a_backend_dying() {
     let serve_bin = env!("CARGO_BIN_EXE_ata-test-serve");
     let backend_addrs: Vec<SocketAddr> =
         (0..2).map(|_| format!("127.0.0.1:{}", free_port()).parse().unwrap()).collect();
-    let mut backends: Vec<Proc> = backend_addrs
+    let mut backends: Vec<ListeningProcess> = backend_addrs
         .iter()
-        .map(|a| Proc::spawn("backend", mock_bin, &["--listen".into(), a.to_string()]))
+        .map(|a| ListeningProcess::spawn("backend", mock_bin, &["--listen".into(), a.to_string()]))
         .collect();
 
     // Replica A reads the pool from its TOML file (`backends = [...]`), replica B from the
@@ -183,7 +142,7 @@ async fn episodes_survive_a_replica_and_a_backend_dying() {
     let replica_addrs: Vec<SocketAddr> =
         (0..2).map(|_| format!("127.0.0.1:{}", free_port()).parse().unwrap()).collect();
     let metrics_b: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
-    let mut replica_a = Proc::spawn(
+    let mut replica_a = ListeningProcess::spawn(
         "replica A",
         serve_bin,
         &[
@@ -193,7 +152,7 @@ async fn episodes_survive_a_replica_and_a_backend_dying() {
             replica_addrs[0].to_string(),
         ],
     );
-    let mut replica_b = Proc::spawn(
+    let mut replica_b = ListeningProcess::spawn(
         "replica B",
         serve_bin,
         &[
@@ -213,7 +172,7 @@ async fn episodes_survive_a_replica_and_a_backend_dying() {
     let tasks: Vec<_> = (0..EPISODES)
         .map(|e| tokio::spawn(run_episode(e, clients.clone(), Arc::clone(&done))))
         .collect();
-    let replica_b_status = |b: &mut Proc| format!("replica B: {:?}", b.child.try_wait());
+    let replica_b_status = |b: &mut ListeningProcess| format!("replica B: {:?}", b.try_wait());
     if let Err(e) = wait_until(&done, KILL_REPLICA_AT, &tasks).await {
         panic!("{e}; {}", replica_b_status(&mut replica_b));
     }

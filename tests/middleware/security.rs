@@ -4,7 +4,6 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::PathBuf;
-use std::sync::Arc;
 
 use ata_tests::*;
 use tonic::Code;
@@ -275,27 +274,12 @@ async fn in_flight_limit_answers_resource_exhausted() {
 #[tokio::test]
 async fn remote_backend_over_tls() {
     let pki = pki();
-    let backend = Arc::new(ata_backend_mock::MockBackend::new(Default::default()));
-    let listener = ata_backend_grpc::net::bind("127.0.0.1:0".parse().unwrap()).unwrap();
-    let addr = listener.local_addr().unwrap();
     let identity = Identity::from_pem(
         std::fs::read(&pki.server_cert).unwrap(),
         std::fs::read(&pki.server_key).unwrap(),
     );
-    let tls = tonic::transport::ServerTlsConfig::new().identity(identity);
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let served = tokio::spawn(
-        ata_backend_grpc::server_builder()
-            .tls_config(tls)
-            .unwrap()
-            .add_service(ata_backend_grpc::policy_backend_server(
-                backend,
-                ata_backend_grpc::DecodeLimits::default(),
-            ))
-            .serve_with_incoming_shutdown(ata_backend_grpc::incoming(listener), async {
-                let _ = stop_rx.await;
-            }),
-    );
+    let (addr, stop_tx, served) =
+        serve_mock_backend_tls(tonic::transport::ServerTlsConfig::new().identity(identity));
     let mut config = test_config();
     config.backend = format!("grpc+tls://localhost:{}", addr.port());
     config.backend_tls_ca = Some(pki.ca.clone());

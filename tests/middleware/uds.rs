@@ -6,10 +6,9 @@
 //! restarted on the same path (over its stale socket file) the middleware serves again.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 
 use ata_tests::*;
 use tonic::Code;
@@ -18,49 +17,8 @@ use tonic_health::pb::health_check_response::ServingStatus;
 const MOCK_BIN: &str = env!("CARGO_BIN_EXE_ata-test-mock-backend");
 const SERVE_BIN: &str = env!("CARGO_BIN_EXE_ata-test-serve");
 
-/// A child process that printed `listening on WHERE`; SIGKILLed on drop.
-struct Proc {
-    child: Child,
-    /// What followed `listening on `.
-    at: String,
-}
-
-impl Proc {
-    fn spawn(name: &str, binary: &str, args: &[String]) -> Self {
-        let mut child = Command::new(binary)
-            .args(args)
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .unwrap_or_else(|e| panic!("spawning {name} ({binary}): {e}"));
-        let mut stdout = BufReader::new(child.stdout.take().unwrap());
-        let mut line = String::new();
-        stdout.read_line(&mut line).unwrap();
-        let at = line
-            .trim()
-            .strip_prefix("listening on ")
-            .unwrap_or_else(|| panic!("{name} said {line:?}"))
-            .to_string();
-        // Keep draining what it prints next: a closed pipe would fail its later writes.
-        std::thread::spawn(move || std::io::copy(&mut stdout, &mut std::io::sink()));
-        Self { child, at }
-    }
-
-    fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        self.kill();
-    }
-}
-
 /// `ata serve` in front of `backend`, unguided by default.
-fn serve(backend: &str) -> Proc {
+fn serve(backend: &str) -> ListeningProcess {
     let args: Vec<String> = [
         "--backend",
         backend,
@@ -74,10 +32,10 @@ fn serve(backend: &str) -> Proc {
     .iter()
     .map(|s| s.to_string())
     .collect();
-    Proc::spawn("ata serve", SERVE_BIN, &args)
+    ListeningProcess::spawn("ata serve", SERVE_BIN, &args)
 }
 
-async fn client(serve: &Proc) -> Client {
+async fn client(serve: &ListeningProcess) -> Client {
     let addr: SocketAddr = serve.at.parse().unwrap();
     AtaServiceClient::new(connect(addr).await)
 }
@@ -90,8 +48,11 @@ fn unix_uri(path: &Path) -> String {
 async fn a_guided_episode_through_a_unix_socket_backend() {
     let dir = tempfile::tempdir().unwrap();
     let socket = dir.path().join("policy.sock");
-    let mut backend =
-        Proc::spawn("mock backend", MOCK_BIN, &["--unix".into(), socket.display().to_string()]);
+    let mut backend = ListeningProcess::spawn(
+        "mock backend",
+        MOCK_BIN,
+        &["--unix".into(), socket.display().to_string()],
+    );
     assert_eq!(backend.at, unix_uri(&socket));
     let middleware = serve(&unix_uri(&socket));
     let mut client = client(&middleware).await;
@@ -157,8 +118,11 @@ async fn a_guided_episode_through_a_unix_socket_backend() {
 
     // Restarted on the same path (the killed server left its socket file behind): the
     // middleware reconnects and serves again.
-    let _backend =
-        Proc::spawn("mock backend", MOCK_BIN, &["--unix".into(), socket.display().to_string()]);
+    let _backend = ListeningProcess::spawn(
+        "mock backend",
+        MOCK_BIN,
+        &["--unix".into(), socket.display().to_string()],
+    );
     wait_health(&connect(middleware.at.parse().unwrap()).await, "", ServingStatus::Serving).await;
     let sent = observation(9);
     let reply = client

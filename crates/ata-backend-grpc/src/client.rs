@@ -208,13 +208,10 @@ impl GrpcBackend {
         }
         let origin = tonic::transport::Uri::from_static("http://localhost");
         let endpoint = tonic::transport::Endpoint::from(origin.clone())
-            .initial_stream_window_size(HTTP2_WINDOW)
-            .initial_connection_window_size(HTTP2_WINDOW * 2)
-            .max_frame_size(HTTP2_MAX_FRAME)
             .http2_keep_alive_interval(Duration::from_secs(30))
             .keep_alive_while_idle(true);
         let connector = crate::net::UnixConnector::new(path.clone(), options.connect_timeout);
-        let transport = Transport::Channel(endpoint.connect_with_connector_lazy(connector));
+        let transport = Transport::Channel(crate::channel_with(endpoint, connector));
         let client = PolicyBackendClient::with_origin(transport, origin)
             .max_decoding_message_size(options.max_message_bytes)
             .max_encoding_message_size(options.max_message_bytes);

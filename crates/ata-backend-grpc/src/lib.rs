@@ -44,12 +44,25 @@ pub fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::
 /// A lazily connecting channel to `endpoint` through [`net::Connector`] (large socket
 /// buffers, TCP_NODELAY) with the HTTP/2 settings of [`server_builder`]. Needs a tokio runtime.
 pub fn channel(endpoint: tonic::transport::Endpoint) -> tonic::transport::Channel {
+    channel_with(endpoint.tcp_nodelay(true), net::Connector)
+}
+
+/// [`channel`] through another connector (e.g. [`net::UnixConnector`]).
+pub fn channel_with<C>(
+    endpoint: tonic::transport::Endpoint,
+    connector: C,
+) -> tonic::transport::Channel
+where
+    C: tonic::codegen::Service<tonic::transport::Uri> + Send + 'static,
+    C::Response: hyper::rt::Read + hyper::rt::Write + Send + Unpin + 'static,
+    C::Future: Send,
+    C::Error: std::error::Error + Send + Sync + 'static,
+{
     endpoint
-        .tcp_nodelay(true)
         .initial_stream_window_size(HTTP2_WINDOW)
         .initial_connection_window_size(HTTP2_WINDOW * 2)
         .max_frame_size(HTTP2_MAX_FRAME)
-        .connect_with_connector_lazy(net::Connector)
+        .connect_with_connector_lazy(connector)
 }
 
 /// A tonic server builder tuned for loopback/LAN frames: TCP_NODELAY, large HTTP/2 windows,

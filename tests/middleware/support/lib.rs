@@ -245,39 +245,101 @@ pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
-/// The standalone mock backend running as a child process.
-pub struct MockProcess {
+/// A server running as a child process that printed `listening on WHERE` on its first stdout
+/// line; SIGKILLed and reaped on drop.
+pub struct ListeningProcess {
     child: Child,
-    pub addr: SocketAddr,
+    name: String,
+    /// What followed `listening on ` (an address, or `unix://PATH`).
+    pub at: String,
 }
 
-impl MockProcess {
-    /// Starts `binary --listen addr` and waits for its `listening on` line.
-    pub fn spawn(binary: &str, addr: SocketAddr) -> Self {
+impl ListeningProcess {
+    /// Starts `binary args...` (logging at `warn`) and waits for its `listening on` line.
+    pub fn spawn(name: &str, binary: &str, args: &[String]) -> Self {
         let mut child = Command::new(binary)
-            .args(["--listen", &addr.to_string()])
+            .args(args)
+            .env("RUST_LOG", "warn")
             .stdout(Stdio::piped())
-            .stderr(Stdio::null())
+            .stderr(Stdio::inherit())
             .spawn()
-            .expect("spawning the mock backend");
-        let stdout = child.stdout.take().unwrap();
+            .unwrap_or_else(|e| panic!("spawning {name} ({binary}): {e}"));
+        let mut stdout = BufReader::new(child.stdout.take().unwrap());
         let mut line = String::new();
-        BufReader::new(stdout).read_line(&mut line).unwrap();
-        assert!(line.starts_with("listening on"), "mock backend said {line:?}");
-        Self { child, addr }
+        stdout.read_line(&mut line).unwrap();
+        let at = line
+            .trim()
+            .strip_prefix("listening on ")
+            .unwrap_or_else(|| panic!("{name} said {line:?}"))
+            .to_string();
+        // Keep draining what it prints next: a closed pipe would make its later writes fail.
+        std::thread::spawn(move || std::io::copy(&mut stdout, &mut std::io::sink()));
+        Self { child, name: name.to_string(), at }
     }
 
     /// SIGKILL and reap.
     pub fn kill(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
+        eprintln!("killed {}", self.name);
+    }
+
+    /// The exit status if it has exited (see [`Child::try_wait`]).
+    pub fn try_wait(&mut self) -> std::io::Result<Option<std::process::ExitStatus>> {
+        self.child.try_wait()
     }
 }
 
-impl Drop for MockProcess {
+impl Drop for ListeningProcess {
     fn drop(&mut self) {
-        self.kill();
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
+}
+
+/// The standalone mock backend running as a child process on a TCP address.
+pub struct MockProcess {
+    process: ListeningProcess,
+    pub addr: SocketAddr,
+}
+
+impl MockProcess {
+    /// Starts `binary --listen addr` and waits for its `listening on` line.
+    pub fn spawn(binary: &str, addr: SocketAddr) -> Self {
+        let process =
+            ListeningProcess::spawn("mock backend", binary, &["--listen".into(), addr.to_string()]);
+        Self { process, addr }
+    }
+
+    /// SIGKILL and reap.
+    pub fn kill(&mut self) {
+        self.process.kill();
+    }
+}
+
+/// The mock policy served as `ata.v1.PolicyBackend` over TLS on a loopback port until the
+/// returned sender fires (or is dropped); the handle yields the server's result.
+pub fn serve_mock_backend_tls(
+    tls: tonic::transport::ServerTlsConfig,
+) -> (
+    SocketAddr,
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+) {
+    let backend = Arc::new(MockBackend::new(MockConfig::default()));
+    let listener = ata_backend_grpc::net::bind("127.0.0.1:0".parse().unwrap()).unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let served = tokio::spawn(
+        ata_backend_grpc::server_builder()
+            .tls_config(tls)
+            .unwrap()
+            .add_service(ata_backend_grpc::policy_backend_server(backend, DecodeLimits::default()))
+            .serve_with_incoming_shutdown(ata_backend_grpc::incoming(listener), async {
+                let _ = stop_rx.await;
+            }),
+    );
+    (addr, stop_tx, served)
 }
 
 /// Reads `http://addr/path` with a bare HTTP/1.1 GET.

@@ -168,13 +168,18 @@ def _scheduled(freq: str, call: int) -> bool:
     return call % int(freq) == 0
 
 
+def _reference() -> Any:
+    """The numpy reference of the masks (``tests/golden/ata_reference.py``), loaded once per worker."""
+    if "reference" not in _W:
+        from .report import load_reference
+
+        _W["reference"] = load_reference(REPO)
+    return _W["reference"]
+
+
 def oracle_guided(env: Any, obs: Any, grid: int = 8, sigma_patches: float = 1.0) -> Any:
     """``obs.image`` greyed with the attention-mask formula on an ideal map of the target."""
-    from .report import load_reference
-
-    ref = _W.get("reference")
-    if ref is None:
-        ref = _W["reference"] = load_reference(REPO)
+    ref = _reference()
     h, w = obs.image.shape[:2]
     u, v = obs.camera.project(env.object_pos(env.scene.target.name))
     centres_x = (np.arange(grid) + 0.5) * (w / grid) - 0.5
@@ -194,7 +199,6 @@ def oracle_guided(env: Any, obs: Any, grid: int = 8, sigma_patches: float = 1.0)
 def self_guided(obs: Any, layer: int, contrast: float) -> Any:
     """``obs.image`` greyed with the policy's own attention at ``layer``, z-score x ``contrast``."""
     from .policy import PolicyConfig, preprocess_image, state_vector, tokenize
-    from .report import load_reference
 
     if "session" not in _W:
         import onnxruntime as ort
@@ -202,8 +206,7 @@ def self_guided(obs: Any, layer: int, contrast: float) -> Any:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = 1
         _W["session"] = ort.InferenceSession(_W["model"], opts, providers=["CPUExecutionProvider"])
-        _W.setdefault("reference", load_reference(REPO))
-    cfg, ref = PolicyConfig(), _W["reference"]
+    cfg, ref = PolicyConfig(), _reference()
     feed = {"image_front": preprocess_image(obs.image, cfg)[None],
             "instruction": tokenize(obs.instruction, cfg.instruction_tokens)[None],
             "state": state_vector(obs.eef_pos, obs.gripper)[None]}

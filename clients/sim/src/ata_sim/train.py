@@ -332,10 +332,10 @@ def train(
         ep = data.episode_of[idx]
         pick &= torch.from_numpy(np.isfinite(data.cam_to_world[ep]).all(axis=(1, 2)))
         if bool(pick.any()):
-            sel = idx[pick.numpy()]
+            sel, sel_ep = idx[pick.numpy()], ep[pick.numpy()]
             m = cone_masks(torch.from_numpy(data.states[sel, :3]), torch.from_numpy(data.quats[sel]),
-                           torch.from_numpy(data.camera_k[data.episode_of[sel]]),
-                           torch.from_numpy(data.cam_to_world[data.episode_of[sel]]), h, w, shift_px=moved[pick])
+                           torch.from_numpy(data.camera_k[sel_ep]), torch.from_numpy(data.cam_to_world[sel_ep]),
+                           h, w, shift_px=moved[pick])
             out = out.clone() if out is x else out
             out[pick] = blend(out[pick], m)
         return out
