@@ -195,4 +195,13 @@ def test_selfmask_arm_is_attn_at_contrast_one_and_sharper_above() -> None:
     sharp = evaluate.self_guided(obs, 2, 4.0).astype(np.float64)
     soft = want.astype(np.float64)
     assert np.abs(sharp - 128).mean() < np.abs(soft - 128).mean()  # a higher contrast greys more of the frame
+    # selfpeak: the oracle's ideal-map mask, centred on the own map's peak patch
+    psi = att[0, 2].mean(axis=0)[:64].reshape(8, 8)
+    r, c = np.unravel_index(int(psi.argmax()), psi.shape)
+    peaked = evaluate.self_guided(obs, 2, 1.0, peak=True)
+    assert np.array_equal(peaked, evaluate._ideal_guided(obs.image, c * 8 + 3.5, r * 8 + 3.5, 8, 1.0))
+    y, x = r * 8 + 3, c * 8 + 3
+    assert np.abs(peaked[y, x].astype(int) - obs.image[y, x].astype(int)).max() <= 8  # the peak patch is kept
+    arm = evaluate.make_arm("selfpeak", 2, "1", -1, 0.1)
+    assert arm.peak and arm.selfmask_freq == "1"
     evaluate._W.clear()

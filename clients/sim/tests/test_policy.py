@@ -135,6 +135,25 @@ def test_attention_training_and_guided_frames_run(tmp_path: Path) -> None:
         train(data, PolicyConfig(**SMALL), steps=1, guided_prob=1.5)
 
 
+def test_attention_only_demos_feed_the_attention_term_only(tmp_path: Path) -> None:
+    from ata_sim.train import train
+
+    demos, dense = tmp_path / "demos", tmp_path / "dense"
+    write_demos(demos, camera=True)
+    write_demos(dense, camera=True)
+    data, extra = load_demos([demos], 64), load_demos([dense], 64)
+    out = tmp_path / "d.safetensors"
+    train_main(["--demos", str(demos), "--attn-demos", str(dense), "--attn-batch", "4", "--out", str(out),
+                "--steps", "3", "--batch", "8", "--log-every", "3", "--val-episodes", "1", "--d-model", "32",
+                "--layers", "2", "--heads", "2", "--warmup", "1", "--attn-weight", "0.5"])
+    _, info = load_policy(out)
+    assert info["attn_batch"] == 4 and info["attn_episodes"] == extra.episodes and np.isfinite(info["attn_ce"])
+    # the behaviour-cloning set is unchanged by them
+    assert info["episodes"] == data.episodes and info["frames"] == len(data)
+    with pytest.raises(ValueError, match="attn_data"):
+        train(data, PolicyConfig(**SMALL), steps=1, attn_data=extra, attn_batch=4)  # attn_weight 0
+
+
 def test_train_rejects_missing_demos(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="demos: no such file"):
         load_demos([tmp_path / "nope"], 64)

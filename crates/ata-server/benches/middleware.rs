@@ -25,7 +25,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use ata_backend_core::Backend;
+use ata_backend_core::{Backend, PredictRequest};
 use ata_backend_grpc::{DecodeLimits, GrpcBackend, GrpcBackendOptions, serve_backend};
 use ata_backend_mock::MockBackend;
 use ata_proto::v1 as pb;
@@ -207,6 +207,19 @@ fn latency(samples: usize, threads: usize) {
         let mut proxy_uds_client = AtaServiceClient::new(channel(proxy_uds.addr).await);
         let mut embedded_client = AtaServiceClient::new(channel(embedded.addr).await);
         let data = frame(1);
+        // The proxy's own client (GrpcBackend), called from this thread: separates what the
+        // client library costs from what running inside the server costs.
+        let via_client = GrpcBackend::connect_lazy(
+            &format!("http://{backend_addr}"),
+            GrpcBackendOptions::default(),
+        )
+        .unwrap();
+        let domain_obs = ata_backend_grpc::convert::observation_from_proto(
+            observation(data.clone()),
+            &DecodeLimits::default(),
+        )
+        .unwrap();
+        let context = |step: u64| ata_backend_core::CallContext { episode_id: String::new(), step };
         let predict = |step: u64| pb::PredictRequest {
             observation: Some(observation(data.clone())),
             context: Some(pb::CallContext { episode_id: String::new(), step }),
@@ -223,12 +236,17 @@ fn latency(samples: usize, threads: usize) {
             proxy_client.act(act(i)).await.unwrap();
             proxy_uds_client.act(act(i)).await.unwrap();
             embedded_client.act(act(i)).await.unwrap();
+            let ctx = context(i);
+            via_client
+                .predict(PredictRequest { observation: &domain_obs, context: &ctx })
+                .await
+                .unwrap();
         }
         // The middleware's own backend round trip, as it reports it.
         let inner = |r: &pb::ActResponse| {
             Duration::from_micros(r.guidance.as_ref().unwrap().timings.unwrap().predict_us)
         };
-        let mut s: [Vec<Duration>; 8] = Default::default();
+        let mut s: [Vec<Duration>; 9] = Default::default();
         for i in 0..samples as u64 {
             let t = Instant::now();
             direct.info(pb::InfoRequest {}).await.unwrap();
@@ -251,11 +269,27 @@ fn latency(samples: usize, threads: usize) {
             let r = proxy_uds_client.act(act(i)).await.unwrap().into_inner();
             s[6].push(t.elapsed());
             s[7].push(inner(&r));
+            let ctx = context(i);
+            let t = Instant::now();
+            via_client
+                .predict(PredictRequest { observation: &domain_obs, context: &ctx })
+                .await
+                .unwrap();
+            s[8].push(t.elapsed());
         }
         s.map(Series)
     });
-    let [info, direct, through_proxy, through_embedded, direct_uds, inner, proxy_uds_s, inner_uds] =
-        s;
+    let [
+        info,
+        direct,
+        through_proxy,
+        through_embedded,
+        direct_uds,
+        inner,
+        proxy_uds_s,
+        inner_uds,
+        via,
+    ] = s;
     println!(
         "unguided step, 224x224 RAW_RGB8, loopback, {samples} samples each ({threads} worker threads per server):"
     );
@@ -272,6 +306,7 @@ fn latency(samples: usize, threads: usize) {
     proxy_uds_s.show("middleware proxy over UDS: Act -> Predict");
     inner.show("inside the proxy: its Predict over TCP");
     inner_uds.show("inside the proxy: its Predict over UDS");
+    via.show("the proxy's client (GrpcBackend) from the bench thread: Predict over TCP");
     proxy_uds_s.added(&direct, "proxy over UDS (vs direct TCP)");
     proxy_uds_s.added(&direct_uds, "proxy over UDS (vs direct UDS)");
     middleware_rt.block_on(async {

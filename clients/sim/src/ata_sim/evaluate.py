@@ -68,7 +68,7 @@ TUNE_SEEDS = 1_000_000
 EVAL_SEEDS = 2_000_000
 ARMS = ("baseline", "blur", "randomblur", "attn_star", "attn", "act", "ata")
 #: Arms outside the paper's table (a diagnostic upper bound; not in the default run).
-EXTRA_ARMS = ("oracle", "selfmask")
+EXTRA_ARMS = ("oracle", "selfmask", "selfpeak")
 CAMERA = "front"
 
 
@@ -90,6 +90,9 @@ class Arm:
     #: the mask-contrast lever the server does not have. Uses ``layer``.
     selfmask_freq: str = "never"
     contrast: float = 1.0
+    #: With ``selfmask_freq``: the ideal-map mask of ``oracle`` centred on the policy's own
+    #: attention peak instead of the sigmoid of its z-score (the peak-mask probe).
+    peak: bool = False
 
     def overrides(self, seed: int) -> dict[str, Any]:
         """``GuidanceOverrides`` fields for the episode of ``seed`` (random blur is seeded by it)."""
@@ -117,6 +120,7 @@ def make_arm(name: str, layer: int, freq: str, action_step: int, random_blur_p: 
         "ata": Arm("ata", attention_freq=str(freq), layer=layer, action_step=action_step),
         "oracle": Arm("oracle", oracle_freq=str(freq)),
         "selfmask": Arm("selfmask", selfmask_freq=str(freq), layer=layer, contrast=contrast),
+        "selfpeak": Arm("selfpeak", selfmask_freq=str(freq), layer=layer, peak=True),
     }
     if name not in table:
         raise ValueError(f"--arms: unknown arm {name!r}; known: {', '.join(ARMS + EXTRA_ARMS)}")
@@ -179,24 +183,30 @@ def _reference() -> Any:
 
 def oracle_guided(env: Any, obs: Any, grid: int = 8, sigma_patches: float = 1.0) -> Any:
     """``obs.image`` greyed with the attention-mask formula on an ideal map of the target."""
-    ref = _reference()
-    h, w = obs.image.shape[:2]
     u, v = obs.camera.project(env.object_pos(env.scene.target.name))
+    return _ideal_guided(obs.image, float(u), float(v), grid, sigma_patches)
+
+
+def _ideal_guided(image: Any, u: float, v: float, grid: int, sigma_patches: float) -> Any:
+    """``image`` greyed with the attention-mask formula on a Gaussian map centred on pixel (u, v)."""
+    ref = _reference()
+    obs_image = image
+    h, w = image.shape[:2]
     centres_x = (np.arange(grid) + 0.5) * (w / grid) - 0.5
     centres_y = (np.arange(grid) + 0.5) * (h / grid) - 0.5
     if not (np.isfinite(u) and np.isfinite(v)):
-        return obs.image
+        return obs_image
     ideal = np.exp(-0.5 * (((centres_y[:, None] - v) / (sigma_patches * h / grid)) ** 2
                            + ((centres_x[None, :] - u) / (sigma_patches * w / grid)) ** 2))
     try:
-        return ref.blend(obs.image, ref.attention_mask(ideal, h, w))
+        return ref.blend(obs_image, ref.attention_mask(ideal, h, w))
     except ref.NotApplicable:  # the target is far outside the frame: the map is flat, as the server would not guide
-        return obs.image
+        return obs_image
     except Exception as e:  # the reference's own exception types do not unpickle in the parent
         raise RuntimeError(f"oracle mask: {type(e).__name__}: {e}") from None
 
 
-def self_guided(obs: Any, layer: int, contrast: float) -> Any:
+def self_guided(obs: Any, layer: int, contrast: float, peak: bool = False) -> Any:
     """``obs.image`` greyed with the policy's own attention at ``layer``, z-score x ``contrast``."""
     from .policy import PolicyConfig, preprocess_image, state_vector, tokenize
 
@@ -214,8 +224,11 @@ def self_guided(obs: Any, layer: int, contrast: float) -> Any:
     psi = attention[0, layer].mean(axis=0)[: cfg.image_tokens].astype(np.float64).reshape(cfg.grid, cfg.grid)
     if not psi.std() >= ref.STD_EPS:
         return obs.image
-    z = (psi - psi.mean()) / psi.std()
     h, w = obs.image.shape[:2]
+    if peak:
+        r, c = np.unravel_index(int(psi.argmax()), psi.shape)
+        return _ideal_guided(obs.image, (c + 0.5) * w / cfg.grid - 0.5, (r + 0.5) * h / cfg.grid - 0.5, cfg.grid, 1.0)
+    z = (psi - psi.mean()) / psi.std()
     return ref.blend(obs.image, ref.bilinear_upsample(ref.sigmoid(contrast * z), h, w))
 
 
@@ -244,7 +257,7 @@ def run_episode(task: dict[str, Any]) -> dict[str, Any]:
                 state = RobotState(eef=EefPose.from_quat_xyzw(obs.eef_pos, obs.eef_quat_xyzw), gripper=obs.gripper)
                 image = oracle_guided(env, obs) if _scheduled(arm.oracle_freq, calls) else obs.image
                 if _scheduled(arm.selfmask_freq, calls):
-                    image = self_guided(obs, arm.layer, arm.contrast)
+                    image = self_guided(obs, arm.layer, arm.contrast, arm.peak)
                 try:
                     actions, rep = ep.act(images={CAMERA: image}, instruction=obs.instruction, state=state,
                                           cameras={CAMERA: params})

@@ -258,12 +258,16 @@ def train(
     attn_sigma: float = 1.0,
     guided_prob: float = 0.0,
     cone_prob: float = 0.0,
+    attn_data: DemoSet | None = None,
+    attn_batch: int = 0,
 ) -> tuple[VlaPolicy, dict[str, Any]]:
     """Train from scratch (or on from ``init``); returns the model (eval mode) and a summary dict.
 
     ``attn_weight`` / ``attn_layer`` / ``attn_sigma``: the attention-localisation term, and
     ``guided_prob`` / ``cone_prob``: the share of frames greyed out with the model's own
-    attention mask / the action cone (see :mod:`ata_sim.guided_aug`).
+    attention mask / the action cone (see :mod:`ata_sim.guided_aug`). ``attn_data``: frames
+    that only the attention term sees (``attn_batch`` of them per step, no behaviour cloning on
+    them), e.g. denser scenes of the training kinds.
     """
     if steps < 1:
         raise ValueError(f"steps: must be >= 1, got {steps}")
@@ -276,6 +280,8 @@ def train(
             raise ValueError(f"{name}: must be in [0, 1], got {p}")
     if attn_weight < 0:
         raise ValueError(f"attn_weight: must be >= 0, got {attn_weight}")
+    if attn_data is not None and (attn_batch < 1 or attn_weight <= 0):
+        raise ValueError(f"attn_data: needs attn_batch >= 1 and attn_weight > 0, got {attn_batch} and {attn_weight}")
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -293,6 +299,8 @@ def train(
     is_val = np.isin(data.episode_of, list(val_eps))
     train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
     tokens = np.stack([tokenize(t, cfg.instruction_tokens) for t in data.instructions])
+    attn_tokens = (np.stack([tokenize(t, cfg.instruction_tokens) for t in attn_data.instructions])
+                   if attn_data is not None else None)
     scale = torch.tensor(cfg.action_scale)
 
     def batch_tensors(idx: npt.NDArray[np.int64], aug: bool) -> tuple[torch.Tensor, ...]:
@@ -340,6 +348,17 @@ def train(
             out[pick] = blend(out[pick], m)
         return out
 
+    def attention_only_loss() -> torch.Tensor:
+        """The localisation term on a batch of ``attn_data`` (shift/jitter augmented)."""
+        assert attn_data is not None and attn_tokens is not None
+        idx = rng.integers(0, len(attn_data), size=attn_batch)
+        x, moved = augment(torch.from_numpy(attn_data.images[idx]), shift, gen)
+        ids = torch.from_numpy(attn_tokens[attn_data.episode_of[idx]])
+        st = torch.from_numpy(attn_data.states[idx])
+        frame_uv = torch.from_numpy(attn_data.frame_uv[idx]) + moved * (2.0 / (cfg.image_size - 1))
+        _, rows, _ = model.forward_train(_normalise(x, cfg), ids, st)
+        return localisation_loss(rows, layer, attention_target(frame_uv, cfg.grid, cfg.image_size, attn_sigma))
+
     def lr_at(step: int) -> float:
         if step < warmup:
             return lr * (step + 1) / warmup
@@ -349,7 +368,8 @@ def train(
     summary: dict[str, Any] = {
         "seed": seed, "steps": steps, "batch": batch, "lr": lr, "shift": shift, "aux_weight": aux_weight,
         "attn_weight": attn_weight, "attn_layer": layer, "attn_sigma": attn_sigma, "guided_prob": guided_prob,
-        "cone_prob": cone_prob,
+        "cone_prob": cone_prob, "attn_batch": attn_batch if attn_data is not None else 0,
+        "attn_episodes": attn_data.episodes if attn_data is not None else 0,
         "episodes": data.episodes, "frames": len(data), "train_frames": int(train_idx.size),
         "val_episodes": sorted(int(e) for e in val_eps), **(info or {}),
     }
@@ -368,6 +388,8 @@ def train(
         if attn_weight > 0:
             q = attention_target(frame_uv, cfg.grid, cfg.image_size, attn_sigma)
             attn_loss = localisation_loss(rows, layer, q)
+            if attn_data is not None:
+                attn_loss = 0.5 * (attn_loss + attention_only_loss())
             loss = loss + attn_weight * attn_loss
             running_attn += attn_loss.item()
         if aux is not None:
@@ -455,6 +477,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="share of frames greyed out with the model's own attention mask, as ata serve does")
     ap.add_argument("--cone-prob", type=float, default=0.0,
                     help="share of frames greyed out with the action cone of their end-effector pose")
+    ap.add_argument("--attn-demos", type=Path, nargs="+", default=None,
+                    help="demos seen only by the attention term (e.g. denser scenes), no behaviour cloning")
+    ap.add_argument("--attn-batch", type=int, default=32, help="frames of --attn-demos per step")
     args = ap.parse_args(argv)
     if args.threads < 1:
         ap.error(f"--threads: must be >= 1, got {args.threads}")
@@ -465,6 +490,9 @@ def main(argv: list[str] | None = None) -> None:
     t = time.monotonic()
     data = load_demos(args.demos, args.image_size)
     print(f"loaded {data.episodes} episodes, {len(data)} frames in {time.monotonic() - t:.1f}s", file=sys.stderr)
+    attn_data = load_demos(args.attn_demos, args.image_size) if args.attn_demos else None
+    if attn_data is not None:
+        print(f"attention-only: {attn_data.episodes} episodes, {len(attn_data)} frames", file=sys.stderr)
     command = "python -m ata_sim.train " + " ".join(argv if argv is not None else sys.argv[1:])
     init = None
     if args.init is not None:
@@ -478,7 +506,7 @@ def main(argv: list[str] | None = None) -> None:
         seed=args.seed, val_episodes=args.val_episodes, out=args.out, save_every=args.save_every,
         log_every=args.log_every, info={"command": command, "threads": args.threads}, aux_weight=args.aux_weight,
         init=init, attn_weight=args.attn_weight, attn_layer=args.attn_layer, attn_sigma=args.attn_sigma,
-        guided_prob=args.guided_prob, cone_prob=args.cone_prob,
+        guided_prob=args.guided_prob, cone_prob=args.cone_prob, attn_data=attn_data, attn_batch=args.attn_batch,
     )
     print(json.dumps(summary, sort_keys=True))
 
