@@ -357,3 +357,29 @@ async fn action_guidance_not_applicable_is_reported() {
     assert_eq!(got.observation.cameras[0].image, decode(&obs).cameras[0].image);
     h.server.stop().await.unwrap();
 }
+
+#[tokio::test]
+async fn peak_attention_map_is_what_reaches_the_policy() {
+    let mock = mock();
+    let mut config = test_config();
+    config.guidance.attention_map = ata_guidance::AttentionMap::Peak { sigma: 1.5 };
+    let mut h = start(config, mock.clone()).await;
+    let start = pb::StartEpisodeRequest { overrides: Some(overrides("1", -1)) };
+    let id = h.client.start_episode(start).await.unwrap().into_inner().episode_id;
+    let sent = observation(3);
+    let r =
+        pb::ActRequest { episode_id: id, observation: Some(sent.clone()), ..Default::default() };
+    let reply = h.client.act(r).await.unwrap().into_inner();
+    let strategies = reply.guidance.unwrap().strategies;
+    assert_eq!(strategies.len(), 1);
+    assert_eq!(strategies[0].outcome, pb::Outcome::Applied as i32);
+    let obs = decode(&sent);
+    let map = ata_guidance::AttentionMap::Peak { sigma: 1.5 };
+    let want = expected_frame_with(&mock, &obs, "agentview", Some(map), None);
+    let raw = expected_frame(&mock, &obs, "agentview", true, None);
+    let received = mock.control().received();
+    let got = &received[0].observation.camera("agentview").unwrap().image;
+    assert!(got == &want, "the backend's frame is not the peak-map guided frame");
+    assert!(got != &raw, "the peak map must differ from the raw map's mask");
+    h.server.stop().await.unwrap();
+}

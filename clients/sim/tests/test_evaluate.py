@@ -199,9 +199,14 @@ def test_selfmask_arm_is_attn_at_contrast_one_and_sharper_above() -> None:
     psi = att[0, 2].mean(axis=0)[:64].reshape(8, 8)
     r, c = np.unravel_index(int(psi.argmax()), psi.shape)
     peaked = evaluate.self_guided(obs, 2, 1.0, peak=True)
-    assert np.array_equal(peaked, evaluate._ideal_guided(obs.image, c * 8 + 3.5, r * 8 + 3.5, 8, 1.0))
+    gauss = evaluate.peak_map(psi)
+    assert gauss[r, c] == 1.0 and np.isclose(gauss[r, (c + 1) % 8], np.exp(-0.5 if c < 7 else -0.5 * 49))
+    np.testing.assert_array_equal(peaked, ref.blend(obs.image, ref.attention_mask(gauss, 64, 64)))
     y, x = r * 8 + 3, c * 8 + 3
     assert np.abs(peaked[y, x].astype(int) - obs.image[y, x].astype(int)).max() <= 8  # the peak patch is kept
     arm = evaluate.make_arm("selfpeak", 2, "1", -1, 0.1)
     assert arm.peak and arm.selfmask_freq == "1"
+    assert evaluate.parse_attention_map("raw") is None and evaluate.parse_attention_map("peak:1.5") == 1.5
+    with pytest.raises(ValueError, match="attention-map"):
+        evaluate.parse_attention_map("peak:0")
     evaluate._W.clear()

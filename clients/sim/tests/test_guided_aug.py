@@ -118,3 +118,12 @@ def test_attention_check_scores_the_shipped_models() -> None:
     assert mass["vla_attn"] > mass["vla"] and mass["vla_attn"] > 2 * 0.14
     bad = _attention_check(models / "vla.safetensors", "--layer", "3")
     assert bad.returncode != 0 and "--layer: must be in 0..2, got 3" in bad.stderr
+
+
+def test_split_by_attention_counts_each_part() -> None:
+    from ata_sim.attention_check import split_by_attention
+
+    outcomes = {("baseline", 1): True, ("ata", 1): True, ("baseline", 2): False, ("ata", 2): True,
+                ("baseline", 3): False, ("ata", 3): False, ("baseline", 4): True}  # seed 4 has no ata episode
+    rows = split_by_attention(outcomes, {1: True, 2: False, 3: False, 4: True}, ["ata"])
+    assert rows == [("ata", True, 1, 100.0, 100.0), ("ata", False, 2, 0.0, 50.0)]

@@ -7,6 +7,7 @@
 mod ablation;
 mod action;
 mod attention;
+mod attention_map;
 mod blend;
 mod camera;
 mod error;
@@ -22,6 +23,7 @@ pub use action::{
     ActionCone, ConeProjection, action_guide, action_guide_into, action_mask, project_cone,
 };
 pub use attention::{AttentionGrid, AttentionMasker, attention_mask};
+pub use attention_map::AttentionMap;
 pub use blend::{DEFAULT_BACKGROUND, blend, blend_into};
 pub use camera::{CameraPose, ImageTransform, Intrinsics, PinholeCamera};
 pub use error::{GuidanceError, NotApplicable};

@@ -4,7 +4,7 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
-use ata_guidance::{ActionCone, AttentionFrequency, preset};
+use ata_guidance::{ActionCone, AttentionFrequency, AttentionMap, preset};
 use serde::{Deserialize, Serialize};
 
 use crate::guidance::{FailMode, Fixed, Overrides};
@@ -48,6 +48,10 @@ pub struct GuidanceSection {
     pub background: [u8; 3],
     /// Ask backends for per-head attention (averaged by the middleware).
     pub per_head: bool,
+    /// The map the attention mask is built from: `raw` (the paper's) or `peak[:SIGMA]` (a
+    /// Gaussian of SIGMA patches, default 1, on the attention's peak).
+    #[serde(with = "attention_map_text")]
+    pub attention_map: AttentionMap,
     /// Blur ablation: `never`, `first`, `random:P:SEED`.
     pub blur: String,
 }
@@ -67,8 +71,23 @@ impl Default for GuidanceSection {
             tool_axis: [0.0, 0.0, 1.0],
             background: ata_guidance::DEFAULT_BACKGROUND,
             per_head: false,
+            attention_map: AttentionMap::Raw,
             blur: "never".into(),
         }
+    }
+}
+
+/// `guidance.attention_map` as its text form (`raw`, `peak`, `peak:1.5`).
+mod attention_map_text {
+    use ata_guidance::AttentionMap;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(map: &AttentionMap, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(map)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<AttentionMap, D::Error> {
+        AttentionMap::parse(&String::deserialize(d)?).map_err(serde::de::Error::custom)
     }
 }
 
@@ -284,6 +303,9 @@ pub struct ServeArgs {
     /// Attention probe time budget, milliseconds.
     #[arg(long, env = "ATA_PROBE_BUDGET_MS")]
     pub probe_budget_ms: Option<u32>,
+    /// The map the attention mask is built from: `raw` or `peak[:SIGMA]`.
+    #[arg(long, env = "ATA_ATTENTION_MAP")]
+    pub attention_map: Option<String>,
     /// Most open episodes.
     #[arg(long, env = "ATA_MAX_EPISODES")]
     pub max_episodes: Option<u32>,
@@ -388,6 +410,10 @@ impl Config {
         }
         if args.action_step.is_some() {
             c.guidance.action_step = args.action_step;
+        }
+        if let Some(text) = &args.attention_map {
+            c.guidance.attention_map = AttentionMap::parse(text)
+                .map_err(|e| anyhow::anyhow!("--attention-map: {}", e.reason))?;
         }
         c.validate()?;
         Ok(c)
@@ -515,6 +541,7 @@ impl Config {
             tool_axis: self.guidance.tool_axis,
             background: self.guidance.background,
             per_head: self.guidance.per_head,
+            attention_map: self.guidance.attention_map,
         }
     }
 

@@ -3,7 +3,7 @@
 use std::time::Duration;
 
 use ata_backend_core::{BackendInfo, GuidanceError};
-use ata_guidance::{ActionCone, AttentionFrequency, BlurSchedule, Schedule, preset};
+use ata_guidance::{ActionCone, AttentionFrequency, AttentionMap, BlurSchedule, Schedule, preset};
 use ata_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 
@@ -84,6 +84,8 @@ pub struct Guidance {
     pub background: [u8; 3],
     /// Ask the backend for per-head grids.
     pub per_head: bool,
+    /// The map the attention mask is built from.
+    pub attention_map: AttentionMap,
     blur_text: String,
 }
 
@@ -96,6 +98,8 @@ pub struct Fixed {
     pub background: [u8; 3],
     /// Ask for per-head grids.
     pub per_head: bool,
+    /// The map the attention mask is built from.
+    pub attention_map: AttentionMap,
 }
 
 fn parse_blur(text: &str) -> Result<BlurSchedule, GuidanceError> {
@@ -146,6 +150,7 @@ impl Guidance {
                 .map_err(|e| e.within("guidance"))?,
             background: fixed.background,
             per_head: fixed.per_head,
+            attention_map: fixed.attention_map,
             blur_text: "never".into(),
         })
     }
@@ -265,7 +270,12 @@ mod tests {
     }
 
     fn fixed() -> Fixed {
-        Fixed { tool_axis: [0.0, 0.0, 1.0], background: [128; 3], per_head: false }
+        Fixed {
+            tool_axis: [0.0, 0.0, 1.0],
+            background: [128; 3],
+            per_head: false,
+            attention_map: AttentionMap::Raw,
+        }
     }
 
     #[test]

@@ -443,7 +443,8 @@ impl Pipeline {
             let entry = grids.iter().find(|a| a.camera == g.name).ok_or_else(|| {
                 ProbeFailure::BadGrid(format!("no attention returned for camera {:?}", g.name))
             })?;
-            parsed.push(entry.grid(&layout).map_err(|e| ProbeFailure::BadGrid(e.to_string()))?);
+            let grid = entry.grid(&layout).map_err(|e| ProbeFailure::BadGrid(e.to_string()))?;
+            parsed.push(guidance.attention_map.apply(&grid).into_owned());
         }
         let mut masker = AttentionMasker::new();
         for (g, grid) in guided.iter_mut().zip(parsed) {

@@ -241,7 +241,12 @@ mod tests {
     fn guidance() -> Arc<Guidance> {
         let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
         let info = rt.block_on(ata_backend_mock::MockBackend::default().info()).unwrap();
-        let fixed = Fixed { tool_axis: [0.0, 0.0, 1.0], background: [128; 3], per_head: false };
+        let fixed = Fixed {
+            tool_axis: [0.0, 0.0, 1.0],
+            background: [128; 3],
+            per_head: false,
+            attention_map: ata_guidance::AttentionMap::Raw,
+        };
         Arc::new(Guidance::baseline(&fixed, &info).unwrap())
     }
 

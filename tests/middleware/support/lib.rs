@@ -13,7 +13,8 @@ use ata_backend_grpc::DecodeLimits;
 use ata_backend_grpc::convert::observation_from_proto;
 use ata_backend_mock::{MockBackend, MockConfig, mock_actions};
 use ata_guidance::{
-    ActionCone, AttentionGrid, DEFAULT_BACKGROUND, MaskOutcome, action_mask, attention_mask, blend,
+    ActionCone, AttentionGrid, AttentionMap, DEFAULT_BACKGROUND, MaskOutcome, action_mask,
+    attention_mask, blend,
 };
 use ata_server::{Config, RunningServer};
 use bytes::Bytes;
@@ -180,16 +181,27 @@ pub fn expected_frame(
     attention: bool,
     action: Option<&ActionCone>,
 ) -> RgbImage {
+    expected_frame_with(mock, obs, camera, attention.then_some(AttentionMap::Raw), action)
+}
+
+/// [`expected_frame`] with the attention mask built from `attention`'s map of the grid.
+pub fn expected_frame_with(
+    mock: &MockBackend,
+    obs: &Observation,
+    camera: &str,
+    attention: Option<AttentionMap>,
+    action: Option<&ActionCone>,
+) -> RgbImage {
     let cam = obs.camera(camera).unwrap();
     let (w, h) = (cam.image.width(), cam.image.height());
     let mut frame = cam.image.to_frame().unwrap();
-    if attention {
+    if let Some(map) = attention {
         let spec = mock.config().cameras.iter().find(|c| c.name == camera).unwrap();
         let values = mock.attention_values(camera, 1).unwrap();
         let grid =
             AttentionGrid::from_heads(1, spec.grid_rows as usize, spec.grid_cols as usize, &values)
                 .unwrap();
-        match attention_mask(&grid, w, h).unwrap() {
+        match attention_mask(&map.apply(&grid), w, h).unwrap() {
             MaskOutcome::Applied(m) => blend(&mut frame, &m, DEFAULT_BACKGROUND).unwrap(),
             MaskOutcome::NotApplicable(n) => panic!("attention not applicable: {n}"),
         }

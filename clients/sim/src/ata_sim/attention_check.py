@@ -9,6 +9,13 @@ probe returns) is compared with the scene's privileged state: the share of episo
 attention peak lies on the target object (the object nearest to the peak patch's centre, in
 pixels, is the target), the attention mass within 1 patch of the target's projected centre, and
 that mass for a uniform map. Prints a Markdown table; nothing is written.
+
+    python -m ata_sim.attention_check --weights W --suites clutter --run out/eval/RUN --arms ata,oracle
+
+With ``--run`` (an evaluation's output folder; its ``episodes.jsonl`` for the same model) it
+also splits that run's seeds by whether the attention peak is on the target and prints, per
+part, the baseline's success and each of ``--arms``': does guidance help where the policy's
+own attention is right, and what happens where it is wrong.
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ import torch
 from .evaluate import seed_list
 from .policy import load_policy, preprocess_image, state_vector, tokenize
 
-__all__ = ["check_suite", "main"]
+__all__ = ["check_suite", "main", "split_by_attention"]
 
 
 def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict[str, float]:
@@ -39,6 +46,7 @@ def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict
     g, patch = cfg.grid, cfg.image_size / cfg.grid
     centres = (np.arange(g) + 0.5) * patch - 0.5
     on_target, near_mass, n = 0, 0.0, 0
+    per_seed: dict[int, bool] = {}
     with TabletopEnv(load_suite(suite), image_size=cfg.image_size) as env:
         for seed in seeds:
             obs = env.reset(seed)
@@ -55,13 +63,48 @@ def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict
             peak = np.array([centres[c], centres[r]])
             nearest = names[int(np.nanargmin(np.linalg.norm(uv - peak, axis=1)))]
             on_target += int(nearest == env.scene.target.name)
+            per_seed[int(seed)] = nearest == env.scene.target.name
             tu, tv = uv[names.index(env.scene.target.name)]
             rr, cc = np.meshgrid(centres, centres, indexing="ij")
             near = (np.abs(rr - tv) <= 1.5 * patch) & (np.abs(cc - tu) <= 1.5 * patch)
             near_mass += float(att[near].sum())
             n += 1
     return {"episodes": n, "peak_on_target": on_target / max(n, 1), "mass_near_target": near_mass / max(n, 1),
-            "uniform_mass": 9.0 / (g * g)}
+            "uniform_mass": 9.0 / (g * g), "per_seed": per_seed}
+
+
+def split_by_attention(
+    outcomes: dict[tuple[str, int], bool], on_target: dict[int, bool], arms: list[str]
+) -> list[tuple[str, bool, int, float, float]]:
+    """``(arm, peak on target?, seeds, baseline %, arm %)`` over the seeds both runs have.
+
+    ``outcomes``: ``(arm, seed) -> success`` of one suite; ``on_target``: seed -> peak on target.
+    """
+    rows = []
+    for arm in arms:
+        for flag in (True, False):
+            seeds = [s for s, ok in on_target.items()
+                     if ok == flag and ("baseline", s) in outcomes and (arm, s) in outcomes]
+            if not seeds:
+                continue
+            base = 100.0 * sum(outcomes[("baseline", s)] for s in seeds) / len(seeds)
+            got = 100.0 * sum(outcomes[(arm, s)] for s in seeds) / len(seeds)
+            rows.append((arm, flag, len(seeds), base, got))
+    return rows
+
+
+def _outcomes(run: Path, suite: str) -> dict[tuple[str, int], bool]:
+    import json
+
+    path = run / "episodes.jsonl"
+    if not path.is_file():
+        raise FileNotFoundError(f"--run: no {path}")
+    out = {}
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        if Path(str(r["suite"])).stem == Path(suite).stem:
+            out[(str(r["arm"]), int(r["seed"]))] = bool(r["success"])
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -71,6 +114,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seeds", default="eval", help="tune, eval or A:B")
     ap.add_argument("--layer", type=int, default=2)
+    ap.add_argument("--run", type=Path, default=None,
+                    help="an evaluation's --out folder: split its outcomes by attention (its seeds are used)")
+    ap.add_argument("--arms", default="ata", help="with --run: the arms compared with baseline")
     args = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     torch.set_num_threads(1)
@@ -82,13 +128,23 @@ def main(argv: list[str] | None = None) -> None:
           file=sys.stderr)
     print("| Suite | episodes | attention peak on the target % | mass within 1 patch of the target | uniform |")
     print("|---|---|---|---|---|")
+    splits = []
     for suite in [s.strip() for s in args.suites.split(",") if s.strip()]:
         try:
-            r = check_suite(args.weights, suite, seeds, args.layer)
+            outcomes = _outcomes(args.run, suite) if args.run else {}
+            suite_seeds = sorted({s for _, s in outcomes}) if args.run else seeds
+            r = check_suite(args.weights, suite, suite_seeds, args.layer)
         except (ValueError, FileNotFoundError) as e:
             ap.error(str(e))
         print(f"| {suite} | {r['episodes']} | {100 * r['peak_on_target']:.1f} | {r['mass_near_target']:.2f} | "
               f"{r['uniform_mass']:.2f} |")
+        arms = [a.strip() for a in args.arms.split(",") if a.strip()]
+        splits += [(suite, *row) for row in split_by_attention(outcomes, r["per_seed"], arms)]
+    if args.run:
+        print("\n| Suite | arm | attention peak on the target | seeds | baseline % | arm % | difference |")
+        print("|---|---|---|---|---|---|---|")
+        for suite, arm, flag, n, base, got in splits:
+            print(f"| {suite} | {arm} | {'yes' if flag else 'no'} | {n} | {base:.1f} | {got:.1f} | {got - base:+.1f} |")
 
 
 if __name__ == "__main__":

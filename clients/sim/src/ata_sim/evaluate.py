@@ -206,6 +206,30 @@ def _ideal_guided(image: Any, u: float, v: float, grid: int, sigma_patches: floa
         raise RuntimeError(f"oracle mask: {type(e).__name__}: {e}") from None
 
 
+def peak_map(psi: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+    """``ata serve``'s ``attention_map = "peak:SIGMA"``: a Gaussian of ``sigma`` patches on ``psi``'s first maximum."""
+    r0, c0 = np.unravel_index(int(np.argmax(psi)), psi.shape)
+    rr, cc = np.indices(psi.shape)
+    return np.exp(-0.5 * ((rr - r0) ** 2 + (cc - c0) ** 2) / sigma**2)
+
+
+def parse_attention_map(text: str) -> float | None:
+    """``raw`` -> None, ``peak`` -> 1.0, ``peak:SIGMA`` -> SIGMA (as ``ata serve --attention-map``)."""
+    t = text.strip()
+    if t in ("raw", ""):
+        return None
+    if t == "peak":
+        return 1.0
+    if t.startswith("peak:"):
+        try:
+            sigma = float(t[5:])
+        except ValueError:
+            sigma = float("nan")
+        if np.isfinite(sigma) and sigma > 0:
+            return sigma
+    raise ValueError(f"--attention-map: must be raw, peak or peak:SIGMA with SIGMA > 0, got {text!r}")
+
+
 def self_guided(obs: Any, layer: int, contrast: float, peak: bool = False) -> Any:
     """``obs.image`` greyed with the policy's own attention at ``layer``, z-score x ``contrast``."""
     from .policy import PolicyConfig, preprocess_image, state_vector, tokenize
@@ -226,8 +250,7 @@ def self_guided(obs: Any, layer: int, contrast: float, peak: bool = False) -> An
         return obs.image
     h, w = obs.image.shape[:2]
     if peak:
-        r, c = np.unravel_index(int(psi.argmax()), psi.shape)
-        return _ideal_guided(obs.image, (c + 0.5) * w / cfg.grid - 0.5, (r + 0.5) * h / cfg.grid - 0.5, cfg.grid, 1.0)
+        return ref.blend(obs.image, ref.attention_mask(peak_map(psi), h, w))
     z = (psi - psi.mean()) / psi.std()
     return ref.blend(obs.image, ref.bilinear_upsample(ref.sigmoid(contrast * z), h, w))
 
@@ -298,9 +321,12 @@ def run_episode(task: dict[str, Any]) -> dict[str, Any]:
 
 
 def start_server(
-    ata_bin: Path, model: Path, log_dir: Path, timeout_s: float = 30.0
+    ata_bin: Path, model: Path, log_dir: Path, timeout_s: float = 30.0, attention_map: str = "raw"
 ) -> tuple[subprocess.Popen[bytes], str]:
-    """Start ``ata serve --backend onnx:MODEL`` on a free port; returns the process and its address."""
+    """Start ``ata serve --backend onnx:MODEL`` on a free port; returns the process and its address.
+
+    ``attention_map``: the server's ``--attention-map`` (``raw``, the paper's mask, or ``peak[:SIGMA]``).
+    """
     if not ata_bin.is_file():
         raise FileNotFoundError(f"--ata-bin: {ata_bin} not found (build it: cargo build -p ata)")
     if not model.is_file():
@@ -311,7 +337,8 @@ def start_server(
     out = open(log_dir / "serve.out", "wb")
     err = open(log_dir / "serve.log", "wb")
     cmd = [str(ata_bin), "serve", "--config", str(cfg), "--backend", f"onnx:{model}", "--preset", "none",
-           "--listen", "127.0.0.1:0", "--metrics-listen", "off", "--log-format", "json"]
+           "--listen", "127.0.0.1:0", "--metrics-listen", "off", "--log-format", "json",
+           "--attention-map", attention_map]
     proc = subprocess.Popen(cmd, stdout=out, stderr=err)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -430,6 +457,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--action-step", type=int, default=0, help="call i_act of the action cone (act/ata)")
     ap.add_argument("--random-blur-p", type=float, default=0.1)
     ap.add_argument("--contrast", type=float, default=1.0, help="z-score factor of the selfmask arm")
+    ap.add_argument("--attention-map", default="raw",
+                    help="the started server's --attention-map: raw (the paper's mask) or peak[:SIGMA]")
     ap.add_argument("--exec", type=int, default=2, help="actions executed from each chunk")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--pictures", type=int, default=3, help="guided frames per arm picture (0: none)")
@@ -455,6 +484,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 1:
         ap.error(f"--workers: must be >= 1, got {args.workers}")
     try:
+        peak_sigma = parse_attention_map(args.attention_map)
+    except ValueError as e:
+        ap.error(str(e))
+    if args.server is not None and peak_sigma is not None:
+        ap.error("--attention-map: sets the started server's option; with --server, set it on that server")
+    try:
         seeds = seed_list(args.seeds, args.episodes)
     except ValueError as e:
         ap.error(str(e))
@@ -465,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
     proc = None
     address = args.server
     if address is None:
-        proc, address = start_server(args.ata_bin, args.model, out)
+        proc, address = start_server(args.ata_bin, args.model, out, attention_map=args.attention_map)
         print(f"started ata serve (onnx:{args.model}) on {address}", file=sys.stderr)
     try:
         from ata_client import AtaClient
@@ -533,11 +568,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.sweep or args.sweep_ata:
         bases = {r.suite: r for r in arm_results if r.arm == "baseline"}
         (out / "sweep.md").write_text(_sweep_table(arm_results, bases))
-    pics = write_pictures(results, args.model, out / "pictures") if args.pictures else []
+    pics = write_pictures(results, args.model, out / "pictures", peak_sigma) if args.pictures else []
     (out / "run.json").write_text(json.dumps({
         "command": command, "wall_s": round(wall, 1), "seeds": [seeds[0], seeds[-1]], "suites": suites,
         "arms": [a.__dict__ for a in arms], "exec": args.exec, "workers": args.workers, "model": str(args.model),
-        "server": args.server or "started", "backend": info.name, "pictures": [str(p) for p in pics],
+        "server": args.server or "started", "attention_map": args.attention_map, "backend": info.name,
+        "pictures": [str(p) for p in pics],
     }, indent=1) + "\n")
     print(md)
     where = f"; pictures in {out / 'pictures'}" if pics else ""
@@ -545,8 +581,13 @@ def main(argv: list[str] | None = None) -> int:
     return 1 if any(r["errors"] for r in results) else 0
 
 
-def write_pictures(results: list[dict[str, Any]], model: Path, out: Path) -> list[Path]:
-    """One picture per suite and arm from the frames the workers kept (see the module doc)."""
+def write_pictures(
+    results: list[dict[str, Any]], model: Path, out: Path, peak_sigma: float | None = None
+) -> list[Path]:
+    """One picture per suite and arm from the frames the workers kept (see the module doc).
+
+    ``peak_sigma``: the server ran with ``--attention-map peak:SIGMA``; masks use that map.
+    """
     kept = [r for r in results if r["frames"]]
     if not kept:
         return []
@@ -574,7 +615,8 @@ def write_pictures(results: list[dict[str, Any]], model: Path, out: Path) -> lis
                  "instruction": tokenize(fr["instruction"], tokens)[None],
                  "state": np.asarray(fr["state"], dtype=np.float32)[None]}
         att = sess.run(["attention"], feeds)[0]
-        return att[0, layer, :, off : off + rows * cols].reshape(-1, rows, cols)
+        heads = att[0, layer, :, off : off + rows * cols].reshape(-1, rows, cols)
+        return heads if peak_sigma is None else peak_map(heads.mean(axis=0), peak_sigma)[None]
 
     out.mkdir(parents=True, exist_ok=True)
     written = []
