@@ -10,7 +10,9 @@
 //!    backend); (c) proxy over UDS: the middleware reaches the same policy server on a
 //!    Unix-domain socket (`--backend unix:///path`, a co-located policy process), the client
 //!    still reaches the middleware over TCP; the direct-over-UDS baseline is printed too.
-//!    Added = path − baseline.
+//!    Added = path − baseline. (d) a bare forwarder (`PolicyBackend` served over a
+//!    `GrpcBackend`, no sessions, guidance or metrics) on the middleware's runtime: the cost of
+//!    the extra hop by itself, which bounds what any proxy can add from below.
 //! 2. Guided-step throughput: 64 concurrent episodes, attention guidance on every step
 //!    (probe + mask + blend) plus the action cone on step 0, with the in-process mock policy,
 //!    the 64 clients in the same process.
@@ -186,6 +188,24 @@ fn latency(samples: usize, threads: usize) {
         },
     ));
     let unix_target = format!("unix://{}", socket.display());
+    // A bare forwarder on the middleware's runtime: `PolicyBackend` served over a
+    // `GrpcBackend` to the same server (decode, forward, encode; no sessions, guidance or
+    // metrics): what one more gRPC hop costs by itself.
+    let forwarder_addr = middleware_rt.block_on(async {
+        let listener = ata_backend_grpc::net::bind("127.0.0.1:0".parse().unwrap()).unwrap();
+        let addr = listener.local_addr().unwrap();
+        let remote = GrpcBackend::connect_lazy(
+            &format!("http://{backend_addr}"),
+            GrpcBackendOptions::default(),
+        );
+        tokio::spawn(serve_backend(
+            listener,
+            Arc::new(remote.unwrap()),
+            DecodeLimits::default(),
+            std::future::pending(),
+        ));
+        addr
+    });
     // (a) the middleware as a proxy in front of that server (TCP, then UDS); (b) the
     // middleware with the same policy embedded (the in-process backend, as the ONNX backend
     // runs). All unguided.
@@ -203,6 +223,7 @@ fn latency(samples: usize, threads: usize) {
     let s = client_rt.block_on(async {
         let mut direct = PolicyBackendClient::new(channel(backend_addr).await);
         let mut direct_uds = PolicyBackendClient::new(unix_channel(&socket));
+        let mut forwarded = PolicyBackendClient::new(channel(forwarder_addr).await);
         let mut proxy_client = AtaServiceClient::new(channel(proxy.addr).await);
         let mut proxy_uds_client = AtaServiceClient::new(channel(proxy_uds.addr).await);
         let mut embedded_client = AtaServiceClient::new(channel(embedded.addr).await);
@@ -233,6 +254,7 @@ fn latency(samples: usize, threads: usize) {
         for i in 0..300 {
             direct.predict(predict(i)).await.unwrap();
             direct_uds.predict(predict(i)).await.unwrap();
+            forwarded.predict(predict(i)).await.unwrap();
             proxy_client.act(act(i)).await.unwrap();
             proxy_uds_client.act(act(i)).await.unwrap();
             embedded_client.act(act(i)).await.unwrap();
@@ -246,7 +268,7 @@ fn latency(samples: usize, threads: usize) {
         let inner = |r: &pb::ActResponse| {
             Duration::from_micros(r.guidance.as_ref().unwrap().timings.unwrap().predict_us)
         };
-        let mut s: [Vec<Duration>; 9] = Default::default();
+        let mut s: [Vec<Duration>; 10] = Default::default();
         for i in 0..samples as u64 {
             let t = Instant::now();
             direct.info(pb::InfoRequest {}).await.unwrap();
@@ -276,6 +298,9 @@ fn latency(samples: usize, threads: usize) {
                 .await
                 .unwrap();
             s[8].push(t.elapsed());
+            let t = Instant::now();
+            forwarded.predict(predict(i)).await.unwrap();
+            s[9].push(t.elapsed());
         }
         s.map(Series)
     });
@@ -289,6 +314,7 @@ fn latency(samples: usize, threads: usize) {
         proxy_uds_s,
         inner_uds,
         via,
+        through_forwarder,
     ] = s;
     println!(
         "unguided step, 224x224 RAW_RGB8, loopback, {samples} samples each ({threads} worker threads per server):"
@@ -299,6 +325,9 @@ fn latency(samples: usize, threads: usize) {
     through_embedded.show("middleware, policy embedded: Act");
     through_proxy.added(&direct, "proxy (one more gRPC hop)");
     through_embedded.added(&direct, "embedded (same hop count)");
+    through_forwarder.show("bare forwarder: Predict -> remote Predict");
+    through_forwarder.added(&direct, "bare forwarder (the hop alone)");
+    through_proxy.added(&through_forwarder, "proxy vs bare forwarder");
     println!(
         "  co-located policy server on a Unix-domain socket (client -> middleware stays TCP):"
     );
