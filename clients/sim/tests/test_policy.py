@@ -231,3 +231,30 @@ def test_python_backend_serves_predict_and_attention(tmp_path: Path) -> None:
     grid = np.asarray(att.cameras[0].values).reshape(8, 8)
     np.testing.assert_allclose(grid, ref_att[0, 1, :, :64].mean(0).numpy().reshape(8, 8), atol=1e-6)
     json.dumps(policy.info().camera_names)
+
+
+def test_observer_token_is_probed_but_never_seen(tmp_path: Path) -> None:
+    from ata_sim.policy import with_observer
+
+    torch.manual_seed(1)
+    base = VlaPolicy(PolicyConfig(**SMALL)).eval()
+    obs = with_observer(base).eval()
+    assert obs.cfg.observer and obs.cfg.seq_len == base.cfg.seq_len + 1
+    img = torch.randn(2, 3, 64, 64)
+    ids = torch.from_numpy(np.stack([tokenize("pick up the red cube"), tokenize("")]))
+    st = torch.randn(2, 4)
+    with torch.no_grad():
+        a, _ = base(img, ids, st)
+        b, att = obs(img, ids, st)
+        torch.manual_seed(2)
+        obs.observer.copy_(torch.randn_like(obs.observer))  # whatever the observer holds,
+        c, att2 = obs(img, ids, st)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)  # the actions do not depend on it
+    torch.testing.assert_close(b, c, rtol=0, atol=0)
+    assert att.shape == (2, 2, 2, obs.cfg.seq_len) and not torch.allclose(att, att2)  # its rows are the output
+    np.testing.assert_allclose(att.sum(-1).numpy(), 1.0, atol=1e-5)
+    path = tmp_path / "o.safetensors"
+    save_policy(obs, path)
+    again, _ = load_policy(path)
+    assert again.cfg.observer
+    assert export_onnx(again, tmp_path / "o.onnx") <= TOLERANCE

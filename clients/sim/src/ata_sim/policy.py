@@ -49,6 +49,7 @@ __all__ = [
     "save_policy",
     "state_vector",
     "tokenize",
+    "with_observer",
 ]
 
 #: Additive logit bias of masked (padding) keys. Far enough below any logit for the weight to
@@ -89,6 +90,12 @@ class PolicyConfig:
     #: FiLM: the pooled instruction tokens scale and shift the stem's 16x16 feature map
     #: (RT-1-style language conditioning of the vision stem).
     film: bool = False
+    #: An observer token after the readout: no other token attends to it, nothing is read from
+    #: its output, and its attention rows are the model's ``attention`` output (what ATA
+    #: probes) instead of the readout's. Its attention can then be taught to find the target
+    #: without the action path attending the same way (the paper's "attention right, action
+    #: distracted" case of a large VLA's middle layer).
+    observer: bool = False
     extra: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -124,8 +131,8 @@ class PolicyConfig:
 
     @property
     def seq_len(self) -> int:
-        """Whole sequence: image + instruction + state + readout."""
-        return self.image_tokens + self.text_tokens + 2
+        """Whole sequence: image + instruction + state + readout (+ observer)."""
+        return self.image_tokens + self.text_tokens + 2 + int(self.observer)
 
     def to_json(self) -> str:
         """JSON of every field (tuples as lists)."""
@@ -210,6 +217,7 @@ class VlaPolicy(nn.Module):
         self.text_pos = nn.Parameter(torch.randn(1, cfg.text_tokens, d) * 0.02)
         self.state = nn.Sequential(nn.Linear(cfg.state_dim, d), nn.GELU(), nn.Linear(d, d))
         self.readout = nn.Parameter(torch.randn(1, 1, d) * 0.02)
+        self.observer = nn.Parameter(torch.randn(1, 1, d) * 0.02) if cfg.observer else None
         self.blocks = nn.ModuleList([Block(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers)])
         self.norm = nn.LayerNorm(d)
         self.head = nn.Linear(d, cfg.horizon * cfg.action_dim)
@@ -251,17 +259,25 @@ class VlaPolicy(nn.Module):
             feat = self.stem(image)
         img = self.img_norm(feat.flatten(2).transpose(1, 2)) + self.img_pos
         st = self.state((state - self.state_offset) / self.state_scale).unsqueeze(1)
-        x = torch.cat([img, txt, st, self.readout.expand(b, -1, -1)], dim=1)
+        parts = [img, txt, st, self.readout.expand(b, -1, -1)]
+        if self.observer is not None:
+            parts.append(self.observer.expand(b, -1, -1))
+        x = torch.cat(parts, dim=1)
         pad = is_pad.to(x.dtype) * MASK_BIAS
+        tail = 2 + int(self.observer is not None)
         bias = torch.cat(
-            [torch.zeros(b, cfg.image_tokens, dtype=x.dtype), pad, torch.zeros(b, 2, dtype=x.dtype)],
+            [torch.zeros(b, cfg.image_tokens, dtype=x.dtype), pad, torch.zeros(b, tail, dtype=x.dtype)],
             dim=1,
         )[:, None, None, :]
+        if self.observer is not None:  # no query but the observer's own sees the observer
+            hide = torch.zeros(cfg.seq_len, cfg.seq_len, dtype=x.dtype)
+            hide[:-1, -1] = MASK_BIAS
+            bias = bias + hide
         rows = []
         for block in self.blocks:
             x, row = block(x, bias)
             rows.append(row)
-        h = self.norm(x[:, -1])
+        h = self.norm(x[:, -1 - int(self.observer is not None)])
         raw = self.head(h).reshape(b, cfg.horizon, cfg.action_dim)
         aux = self.aux(h) if self.aux is not None else None
         return raw, torch.stack(rows, dim=1), aux
@@ -340,3 +356,20 @@ def load_policy(path: Path) -> tuple[VlaPolicy, dict[str, Any]]:
     model = VlaPolicy(cfg)
     model.load_state_dict(load_file(str(path)))
     return model.eval(), json.loads(meta.get("info", "{}"))
+
+
+def with_observer(model: VlaPolicy) -> VlaPolicy:
+    """``model`` with an observer token added (``PolicyConfig.observer``), started as a copy of
+    the readout so that it first attends as the readout does; the rest is unchanged."""
+    if model.cfg.observer:
+        return model
+    from dataclasses import replace
+
+    out = VlaPolicy(replace(model.cfg, observer=True))
+    missing, unexpected = out.load_state_dict(model.state_dict(), strict=False)
+    if unexpected or missing != ["observer"]:
+        raise ValueError(f"with_observer: unexpected weights {unexpected}, missing {missing}")
+    with torch.no_grad():
+        assert out.observer is not None
+        out.observer.copy_(model.readout)
+    return out.train(model.training)

@@ -480,13 +480,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--attn-demos", type=Path, nargs="+", default=None,
                     help="demos seen only by the attention term (e.g. denser scenes), no behaviour cloning")
     ap.add_argument("--attn-batch", type=int, default=32, help="frames of --attn-demos per step")
+    ap.add_argument("--observer", action="store_true",
+                    help="add an observer token (PolicyConfig.observer): its attention is the probed one")
     args = ap.parse_args(argv)
     if args.threads < 1:
         ap.error(f"--threads: must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
     cfg = PolicyConfig(camera=args.camera, image_size=args.image_size, grid=args.image_size // 8,
                        d_model=args.d_model, layers=args.layers, heads=args.heads, horizon=args.horizon,
-                       coords=not args.no_coords, aux_target=args.aux_weight > 0, film=not args.no_film)
+                       coords=not args.no_coords, aux_target=args.aux_weight > 0, film=not args.no_film,
+                       observer=args.observer)
     t = time.monotonic()
     data = load_demos(args.demos, args.image_size)
     print(f"loaded {data.episodes} episodes, {len(data)} frames in {time.monotonic() - t:.1f}s", file=sys.stderr)
@@ -499,6 +502,10 @@ def main(argv: list[str] | None = None) -> None:
         from .policy import load_policy
 
         init, prev = load_policy(args.init)
+        if args.observer:
+            from .policy import with_observer
+
+            init = with_observer(init)
         init.train()
         command = f"{prev.get('command', '?')} && {command}"
     _, summary = train(
