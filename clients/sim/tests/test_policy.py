@@ -183,7 +183,7 @@ def test_export_matches_torch_and_follows_the_contract(tmp_path: Path, coords: b
     assert sess.get_outputs()[1].shape == [1, 2, 2, model.cfg.seq_len]
 
 
-@pytest.mark.parametrize("name", ["vla", "vla_attn"])
+@pytest.mark.parametrize("name", ["vla", "vla_attn", "vla_dense"])
 def test_shipped_model_matches_its_weights(name: str) -> None:
     models = Path(__file__).resolve().parents[1] / "models"
     weights, onnx_file = models / f"{name}.safetensors", models / f"{name}.onnx"
