@@ -50,7 +50,7 @@ pub struct GuidanceSection {
     pub per_head: bool,
     /// The map the attention mask is built from: `raw` (the paper's) or `peak[:SIGMA]` (a
     /// Gaussian of SIGMA patches, default 1, on the attention's peak).
-    #[serde(with = "attention_map_text")]
+    #[serde(with = "crate::guidance::attention_map_text")]
     pub attention_map: AttentionMap,
     /// Blur ablation: `never`, `first`, `random:P:SEED`.
     pub blur: String,
@@ -74,20 +74,6 @@ impl Default for GuidanceSection {
             attention_map: AttentionMap::Raw,
             blur: "never".into(),
         }
-    }
-}
-
-/// `guidance.attention_map` as its text form (`raw`, `peak`, `peak:1.5`).
-mod attention_map_text {
-    use ata_guidance::AttentionMap;
-    use serde::{Deserialize, Deserializer, Serializer};
-
-    pub fn serialize<S: Serializer>(map: &AttentionMap, s: S) -> Result<S::Ok, S::Error> {
-        s.collect_str(map)
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<AttentionMap, D::Error> {
-        AttentionMap::parse(&String::deserialize(d)?).map_err(serde::de::Error::custom)
     }
 }
 

@@ -102,6 +102,20 @@ pub struct Fixed {
     pub attention_map: AttentionMap,
 }
 
+/// `guidance.attention_map` as its text form (`raw`, `peak`, `peak:1.5`).
+pub(crate) mod attention_map_text {
+    use ata_guidance::AttentionMap;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub(crate) fn serialize<S: Serializer>(map: &AttentionMap, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(map)
+    }
+
+    pub(crate) fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<AttentionMap, D::Error> {
+        AttentionMap::parse(&String::deserialize(d)?).map_err(serde::de::Error::custom)
+    }
+}
+
 fn parse_blur(text: &str) -> Result<BlurSchedule, GuidanceError> {
     let bad = || {
         GuidanceError::new(
