@@ -694,6 +694,21 @@ mod tests {
     }
 
     #[test]
+    fn attention_map_from_file_and_flag() {
+        let c = Config::from_toml("[guidance]\nattention_map = \"peak:2\"\n").unwrap();
+        assert_eq!(c.guidance.attention_map, AttentionMap::Peak { sigma: 2.0 });
+        assert_eq!(Config::from_toml(&c.to_toml().unwrap()).unwrap(), c);
+        let bad = Config::from_toml("[guidance]\nattention_map = \"gauss\"\n").unwrap_err();
+        assert!(format!("{bad:#}").contains("attention_map"), "{bad:#}");
+        let args = ServeArgs { attention_map: Some("peak".into()), ..Default::default() };
+        let c = Config::load(&args).unwrap();
+        assert_eq!(c.fixed().attention_map, AttentionMap::Peak { sigma: 1.0 });
+        let args = ServeArgs { attention_map: Some("peak:-1".into()), ..Default::default() };
+        let e = Config::load(&args).unwrap_err().to_string();
+        assert!(e.starts_with("--attention-map:") && e.contains("> 0"), "{e}");
+    }
+
+    #[test]
     fn auth_token_is_read_from_its_file() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("token");
