@@ -337,8 +337,9 @@ def start_server(
     out = open(log_dir / "serve.out", "wb")
     err = open(log_dir / "serve.log", "wb")
     cmd = [str(ata_bin), "serve", "--config", str(cfg), "--backend", f"onnx:{model}", "--preset", "none",
-           "--listen", "127.0.0.1:0", "--metrics-listen", "off", "--log-format", "json",
-           "--attention-map", attention_map]
+           "--listen", "127.0.0.1:0", "--metrics-listen", "off", "--log-format", "json"]
+    if attention_map.strip() not in ("", "raw"):  # the default needs no flag (older builds lack it)
+        cmd += ["--attention-map", attention_map]
     proc = subprocess.Popen(cmd, stdout=out, stderr=err)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
