@@ -212,7 +212,10 @@ pub(crate) fn checked_rotation(
             format!("not rigid: rotation has determinant {det:.4} (a reflection), must be +1"),
         ));
     }
-    Ok(Rotation3::from_matrix(r))
+    // Closed form (Shepperd's quaternion, renormalised): nalgebra's `Rotation3::from_matrix`
+    // iterates without a bound and never finishes for some matrices near a half turn.
+    let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r));
+    Ok(UnitQuaternion::new_normalize(q.into_inner()).to_rotation_matrix())
 }
 
 #[cfg(test)]
@@ -220,6 +223,26 @@ mod tests {
     use super::*;
 
     const LOOK_DOWN_Z: [f64; 16] = [1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.];
+
+    #[test]
+    fn half_turns_are_accepted_at_once() {
+        // A half turn about y, off by 4e-9 (a fuzz input): nalgebra's iterative
+        // `Rotation3::from_matrix` never returned on it.
+        let fuzzed =
+            [-1., 0., 0., 0., 0., 1.000000003725063, 0., 0., 0., 0., -1., 0., 0., 0., 0., 1.];
+        let flip_x = [1., 0., 0., 0., 0., -1., 0., 0., 0., 0., -1., 0., 0., 0., 0., 1.];
+        // a half turn about (1, 1, 0)/√2, slightly off
+        let diagonal = [0., 1., 0., 0., 1., 0., 0., 0., 0., 0., -1.0002, 0., 0., 0., 0., 1.];
+        for m in [fuzzed, flip_x, diagonal] {
+            let pose = CameraPose::from_row_major(&m).unwrap();
+            let r = pose.camera_to_world().rotation.to_rotation_matrix();
+            let want = Matrix4::from_row_slice(&m).fixed_view::<3, 3>(0, 0).into_owned();
+            assert!((r.matrix() - want).abs().max() < 1e-3, "{m:?} -> {r}");
+            assert!(
+                (r.matrix().transpose() * r.matrix() - Matrix3::identity()).abs().max() < 1e-12
+            );
+        }
+    }
 
     #[test]
     fn projects_with_pinhole_model() {
