@@ -12,7 +12,13 @@ use libfuzzer_sys::fuzz_target;
 /// Pixel limit of the target: a decompression bomb must be refused before it allocates.
 const MAX_PIXELS: u64 = 256 * 256;
 
+static QUIET_CAUGHT_PANICS: std::sync::Once = std::sync::Once::new();
+
 fuzz_target!(|data: &[u8]| {
+    // A panic inside a codec crate is caught by `image_from_proto` (and answered as an error):
+    // print it, but do not abort as libfuzzer-sys's hook would. A panic that escapes the
+    // target still aborts (libfuzzer-sys catches it and aborts), so it is still a crash.
+    QUIET_CAUGHT_PANICS.call_once(|| std::panic::set_hook(Box::new(|info| eprintln!("{info}"))));
     if data.len() < 5 {
         return;
     }

@@ -31,7 +31,13 @@ fn info() -> BackendInfo {
     }
 }
 
+static QUIET_CAUGHT_PANICS: std::sync::Once = std::sync::Once::new();
+
 fuzz_target!(|data: &[u8]| {
+    // A panic inside a codec crate is caught by `image_from_proto` (and answered as an error):
+    // print it, but do not abort as libfuzzer-sys's hook would. A panic that escapes the
+    // target still aborts (libfuzzer-sys catches it and aborts), so it is still a crash.
+    QUIET_CAUGHT_PANICS.call_once(|| std::panic::set_hook(Box::new(|info| eprintln!("{info}"))));
     let Ok(obs) = pb::Observation::decode(data) else { return };
     // A small pixel limit keeps every accepted frame cheap; the checks are the same code.
     let limits = DecodeLimits { max_pixels: 64 * 64, max_cameras: 8 };

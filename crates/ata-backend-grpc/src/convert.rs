@@ -170,23 +170,32 @@ pub fn image_from_proto(image: pb::Image, limits: &DecodeLimits) -> Result<RgbIm
         }
         pb::ImageEncoding::Jpeg | pb::ImageEncoding::Png => {
             let name = if encoding == pb::ImageEncoding::Jpeg { "JPEG" } else { "PNG" };
-            let bad = |e: image::ImageError| err("data", format!("not a valid {name}: {e}"));
             let cursor = Cursor::new(&image.data[..]);
             let decoded = if encoding == pb::ImageEncoding::Jpeg {
-                let d = image::codecs::jpeg::JpegDecoder::new(cursor).map_err(bad)?;
+                let d = guarded(name, || image::codecs::jpeg::JpegDecoder::new(cursor))?;
                 let (dw, dh) = d.dimensions();
                 check_decoded(dw, dh, w, h, limits)?;
-                DynamicImage::from_decoder(d).map_err(bad)?
+                guarded(name, || DynamicImage::from_decoder(d))?
             } else {
-                let d = image::codecs::png::PngDecoder::new(cursor).map_err(bad)?;
+                let d = guarded(name, || image::codecs::png::PngDecoder::new(cursor))?;
                 let (dw, dh) = d.dimensions();
                 check_decoded(dw, dh, w, h, limits)?;
-                DynamicImage::from_decoder(d).map_err(bad)?
+                guarded(name, || DynamicImage::from_decoder(d))?
             };
             let rgb = decoded.into_rgb8();
             let (dw, dh) = rgb.dimensions();
             RgbImage::new(dw, dh, Bytes::from(rgb.into_raw())).map_err(|e| err("data", e.reason))
         }
+    }
+}
+
+/// Runs a step of the `name` codec; its error, or a panic inside the codec crate (a codec bug
+/// on malformed input, e.g. zune-jpeg's AVX2 IDCT), is INVALID_ARGUMENT on `data`.
+fn guarded<T>(name: &str, step: impl FnOnce() -> image::ImageResult<T>) -> Result<T> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(step)) {
+        Ok(Ok(v)) => Ok(v),
+        Ok(Err(e)) => Err(err("data", format!("not a valid {name}: {e}"))),
+        Err(_) => Err(err("data", format!("not a valid {name}: its decoder gave up on it"))),
     }
 }
 
@@ -456,6 +465,23 @@ pub fn attention_from_proto(a: pb::CameraAttention) -> CameraAttention {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_jpeg_that_crashes_its_decoder_is_invalid_argument() {
+        // A fuzz input (encoding byte, width and height as u16 LE, then the file) on which
+        // zune-jpeg 0.5.15's AVX2 IDCT panics.
+        let input = include_bytes!("../../../fuzz/regressions/image/zune-jpeg-idct-panic");
+        let image = pb::Image {
+            encoding: pb::ImageEncoding::Jpeg as i32,
+            width: 0,
+            height: 0,
+            data: Bytes::copy_from_slice(&input[5..]),
+        };
+        let limits = DecodeLimits { max_pixels: 256 * 256, max_cameras: 8 };
+        let e = image_from_proto(image, &limits).unwrap_err();
+        assert_eq!(e.field, "data");
+        assert!(e.reason.starts_with("not a valid JPEG"), "{e}");
+    }
 
     fn raw(w: u32, h: u32, n: usize) -> pb::Image {
         pb::Image {
