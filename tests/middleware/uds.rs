@@ -40,6 +40,17 @@ async fn client(serve: &ListeningProcess) -> Client {
     AtaServiceClient::new(connect(addr).await)
 }
 
+/// A stateless `Act` (the client's own `step`, no episode).
+async fn act_stateless(
+    client: &mut Client,
+    observation: pb::Observation,
+    step: u64,
+) -> Result<pb::ActResponse, tonic::Status> {
+    let request =
+        pb::ActRequest { observation: Some(observation), step: Some(step), ..Default::default() };
+    client.act(request).await.map(tonic::Response::into_inner)
+}
+
 fn unix_uri(path: &Path) -> String {
     format!("unix://{}", path.display())
 }
@@ -106,14 +117,7 @@ async fn a_guided_episode_through_a_unix_socket_backend() {
 
     // The policy server dies: UNAVAILABLE (after the middleware's bounded retries).
     backend.kill();
-    let err = client
-        .act(pb::ActRequest {
-            observation: Some(observation(1)),
-            step: Some(0),
-            ..Default::default()
-        })
-        .await
-        .unwrap_err();
+    let err = act_stateless(&mut client, observation(1), 0).await.unwrap_err();
     assert_eq!(err.code(), Code::Unavailable, "{err}");
 
     // Restarted on the same path (the killed server left its socket file behind): the
@@ -125,15 +129,7 @@ async fn a_guided_episode_through_a_unix_socket_backend() {
     );
     wait_health(&connect(middleware.at.parse().unwrap()).await, "", ServingStatus::Serving).await;
     let sent = observation(9);
-    let reply = client
-        .act(pb::ActRequest {
-            observation: Some(sent.clone()),
-            step: Some(1),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let reply = act_stateless(&mut client, sent.clone(), 1).await.unwrap();
     assert_eq!(reply.actions.unwrap().values, expected_actions(&decode(&sent)));
 }
 
@@ -145,14 +141,7 @@ async fn a_missing_socket_is_unavailable_naming_the_path() {
     let mut client = client(&middleware).await;
     let channel = connect(middleware.at.parse().unwrap()).await;
     assert_eq!(health(&channel, "").await, Some(ServingStatus::NotServing));
-    let err = client
-        .act(pb::ActRequest {
-            observation: Some(observation(2)),
-            step: Some(0),
-            ..Default::default()
-        })
-        .await
-        .unwrap_err();
+    let err = act_stateless(&mut client, observation(2), 0).await.unwrap_err();
     assert_eq!(err.code(), Code::Unavailable, "{err}");
     let path = socket.display().to_string();
     assert!(err.message().contains(&path), "{:?} does not name {path}", err.message());

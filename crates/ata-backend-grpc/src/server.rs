@@ -145,6 +145,19 @@ mod tests {
     use ata_backend_core::{CallContext, CameraInput, Observation, RgbImage};
     use ata_backend_mock::MockBackend;
 
+    /// One 224×224 `agentview` frame of `fill`, instruction "go".
+    fn observation(fill: u8) -> Observation {
+        Observation {
+            cameras: vec![CameraInput {
+                name: "agentview".into(),
+                image: RgbImage::new(224, 224, vec![fill; 224 * 224 * 3]).unwrap(),
+                camera: None,
+            }],
+            instruction: "go".into(),
+            ..Default::default()
+        }
+    }
+
     #[tokio::test]
     async fn mock_over_loopback_matches_in_process() {
         let mock = Arc::new(MockBackend::default());
@@ -158,15 +171,7 @@ mod tests {
         let remote =
             GrpcBackend::connect_lazy(&addr.to_string(), GrpcBackendOptions::default()).unwrap();
         assert_eq!(remote.info().await.unwrap(), mock.info().await.unwrap());
-        let obs = Observation {
-            cameras: vec![CameraInput {
-                name: "agentview".into(),
-                image: RgbImage::new(224, 224, vec![3u8; 224 * 224 * 3]).unwrap(),
-                camera: None,
-            }],
-            instruction: "go".into(),
-            ..Default::default()
-        };
+        let obs = observation(3);
         let ctx = CallContext { episode_id: "e".into(), step: 4 };
         let req = PredictRequest { observation: &obs, context: &ctx };
         assert_eq!(remote.predict(req).await.unwrap(), mock.predict(req).await.unwrap());
@@ -219,15 +224,7 @@ mod tests {
         let remote = GrpcBackend::connect_lazy(&target, options.clone()).unwrap();
         assert_eq!(remote.target(), target);
         assert_eq!(remote.info().await.unwrap(), mock.info().await.unwrap());
-        let obs = Observation {
-            cameras: vec![CameraInput {
-                name: "agentview".into(),
-                image: RgbImage::new(224, 224, vec![9u8; 224 * 224 * 3]).unwrap(),
-                camera: None,
-            }],
-            instruction: "go".into(),
-            ..Default::default()
-        };
+        let obs = observation(9);
         let ctx = CallContext { episode_id: "e".into(), step: 1 };
         let req = PredictRequest { observation: &obs, context: &ctx };
         assert_eq!(remote.predict(req).await.unwrap(), mock.predict(req).await.unwrap());

@@ -1,4 +1,3 @@
-use std::borrow::Cow;
 use std::fmt;
 
 use crate::{AttentionGrid, GuidanceError};
@@ -47,9 +46,9 @@ impl AttentionMap {
     }
 
     /// The map the mask is built from: `grid` itself, or the Gaussian on its peak.
-    pub fn apply<'a>(&self, grid: &'a AttentionGrid) -> Cow<'a, AttentionGrid> {
+    pub fn apply(&self, grid: AttentionGrid) -> AttentionGrid {
         let Self::Peak { sigma } = *self else {
-            return Cow::Borrowed(grid);
+            return grid;
         };
         let (rows, cols) = (grid.rows(), grid.cols());
         let mut peak = 0;
@@ -66,12 +65,9 @@ impl AttentionMap {
                 (scale * (dr * dr + dc * dc)).exp()
             })
             .collect();
-        match AttentionGrid::new(rows, cols, values) {
-            Ok(g) => Cow::Owned(g),
-            // Unreachable for a valid grid and sigma (finite values, same size); the raw map
-            // is the safe answer.
-            Err(_) => Cow::Borrowed(grid),
-        }
+        // Unreachable for a valid grid and sigma (finite values, same size); the raw map is
+        // the safe answer.
+        AttentionGrid::new(rows, cols, values).unwrap_or(grid)
     }
 }
 
@@ -113,11 +109,11 @@ mod tests {
         values[6] = 0.5; // row 1, col 2 of a 3x4 grid
         values[9] = 0.5; // a later tie loses
         let grid = AttentionGrid::new(3, 4, values).unwrap();
-        let map = AttentionMap::Peak { sigma: 2.0 }.apply(&grid);
+        let map = AttentionMap::Peak { sigma: 2.0 }.apply(grid.clone());
         assert_eq!((map.rows(), map.cols()), (3, 4));
         assert_eq!(map.values()[6], 1.0);
         let want = (-0.5f64 * (1.0 + 4.0) / 4.0).exp(); // row 0, col 0: dr 1, dc 2
         assert!((map.values()[0] - want).abs() < 1e-12);
-        assert!(matches!(AttentionMap::Raw.apply(&grid), Cow::Borrowed(g) if *g == grid));
+        assert_eq!(AttentionMap::Raw.apply(grid.clone()), grid);
     }
 }

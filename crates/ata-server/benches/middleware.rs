@@ -95,14 +95,19 @@ async fn channel(addr: std::net::SocketAddr) -> Channel {
 
 /// A client channel to the policy server's Unix-domain socket (same HTTP/2 settings).
 fn unix_channel(path: &std::path::Path) -> Channel {
-    Endpoint::from_static("http://localhost")
-        .initial_stream_window_size(ata_backend_grpc::HTTP2_WINDOW)
-        .initial_connection_window_size(ata_backend_grpc::HTTP2_WINDOW * 2)
-        .max_frame_size(ata_backend_grpc::HTTP2_MAX_FRAME)
-        .connect_with_connector_lazy(ata_backend_grpc::net::UnixConnector::new(
-            path.to_path_buf(),
-            Duration::from_secs(1),
-        ))
+    let connector =
+        ata_backend_grpc::net::UnixConnector::new(path.to_path_buf(), Duration::from_secs(1));
+    ata_backend_grpc::channel_with(Endpoint::from_static("http://localhost"), connector)
+}
+
+/// Runs `$call`, adds its wall time to `$series` and gives its value.
+macro_rules! timed {
+    ($series:expr, $call:expr) => {{
+        let t = Instant::now();
+        let value = $call;
+        $series.push(t.elapsed());
+        value
+    }};
 }
 
 fn percentile(sorted: &[Duration], p: f64) -> Duration {
@@ -188,19 +193,20 @@ fn latency(samples: usize, threads: usize) {
         },
     ));
     let unix_target = format!("unix://{}", socket.display());
+    // Each caller gets its own client (and connection) to the TCP policy server.
+    let tcp_backend = || {
+        GrpcBackend::connect_lazy(&format!("http://{backend_addr}"), GrpcBackendOptions::default())
+            .unwrap()
+    };
     // A bare forwarder on the middleware's runtime: `PolicyBackend` served over a
     // `GrpcBackend` to the same server (decode, forward, encode; no sessions, guidance or
     // metrics): what one more gRPC hop costs by itself.
     let forwarder_addr = middleware_rt.block_on(async {
         let listener = ata_backend_grpc::net::bind("127.0.0.1:0".parse().unwrap()).unwrap();
         let addr = listener.local_addr().unwrap();
-        let remote = GrpcBackend::connect_lazy(
-            &format!("http://{backend_addr}"),
-            GrpcBackendOptions::default(),
-        );
         tokio::spawn(serve_backend(
             listener,
-            Arc::new(remote.unwrap()),
+            Arc::new(tcp_backend()),
             DecodeLimits::default(),
             std::future::pending(),
         ));
@@ -210,10 +216,9 @@ fn latency(samples: usize, threads: usize) {
     // middleware with the same policy embedded (the in-process backend, as the ONNX backend
     // runs). All unguided.
     let (proxy, proxy_uds, embedded) = middleware_rt.block_on(async {
-        let options = GrpcBackendOptions::default;
-        let remote = GrpcBackend::connect_lazy(&format!("http://{backend_addr}"), options());
-        let proxy = ata_server::start(bench_config(), Arc::new(remote.unwrap())).await.unwrap();
-        let remote_uds = GrpcBackend::connect_lazy(&unix_target, options()).unwrap();
+        let proxy = ata_server::start(bench_config(), Arc::new(tcp_backend())).await.unwrap();
+        let remote_uds =
+            GrpcBackend::connect_lazy(&unix_target, GrpcBackendOptions::default()).unwrap();
         let proxy_uds = ata_server::start(bench_config(), Arc::new(remote_uds)).await.unwrap();
         let embedded =
             ata_server::start(bench_config(), Arc::new(MockBackend::default())).await.unwrap();
@@ -230,11 +235,7 @@ fn latency(samples: usize, threads: usize) {
         let data = frame(1);
         // The proxy's own client (GrpcBackend), called from this thread: separates what the
         // client library costs from what running inside the server costs.
-        let via_client = GrpcBackend::connect_lazy(
-            &format!("http://{backend_addr}"),
-            GrpcBackendOptions::default(),
-        )
-        .unwrap();
+        let via_client = tcp_backend();
         let domain_obs = ata_backend_grpc::convert::observation_from_proto(
             observation(data.clone()),
             &DecodeLimits::default(),
@@ -270,37 +271,19 @@ fn latency(samples: usize, threads: usize) {
         };
         let mut s: [Vec<Duration>; 10] = Default::default();
         for i in 0..samples as u64 {
-            let t = Instant::now();
-            direct.info(pb::InfoRequest {}).await.unwrap();
-            s[0].push(t.elapsed());
-            let t = Instant::now();
-            direct.predict(predict(i)).await.unwrap();
-            s[1].push(t.elapsed());
-            let t = Instant::now();
-            let r = proxy_client.act(act(i)).await.unwrap().into_inner();
-            s[2].push(t.elapsed());
+            timed!(s[0], direct.info(pb::InfoRequest {}).await.unwrap());
+            timed!(s[1], direct.predict(predict(i)).await.unwrap());
+            let r = timed!(s[2], proxy_client.act(act(i)).await.unwrap().into_inner());
             s[5].push(inner(&r));
             assert!(r.guidance.unwrap().strategies.is_empty());
-            let t = Instant::now();
-            embedded_client.act(act(i)).await.unwrap();
-            s[3].push(t.elapsed());
-            let t = Instant::now();
-            direct_uds.predict(predict(i)).await.unwrap();
-            s[4].push(t.elapsed());
-            let t = Instant::now();
-            let r = proxy_uds_client.act(act(i)).await.unwrap().into_inner();
-            s[6].push(t.elapsed());
+            timed!(s[3], embedded_client.act(act(i)).await.unwrap());
+            timed!(s[4], direct_uds.predict(predict(i)).await.unwrap());
+            let r = timed!(s[6], proxy_uds_client.act(act(i)).await.unwrap().into_inner());
             s[7].push(inner(&r));
             let ctx = context(i);
-            let t = Instant::now();
-            via_client
-                .predict(PredictRequest { observation: &domain_obs, context: &ctx })
-                .await
-                .unwrap();
-            s[8].push(t.elapsed());
-            let t = Instant::now();
-            forwarded.predict(predict(i)).await.unwrap();
-            s[9].push(t.elapsed());
+            let request = PredictRequest { observation: &domain_obs, context: &ctx };
+            timed!(s[8], via_client.predict(request).await.unwrap());
+            timed!(s[9], forwarded.predict(predict(i)).await.unwrap());
         }
         s.map(Series)
     });

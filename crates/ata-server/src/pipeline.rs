@@ -444,7 +444,7 @@ impl Pipeline {
                 ProbeFailure::BadGrid(format!("no attention returned for camera {:?}", g.name))
             })?;
             let grid = entry.grid(&layout).map_err(|e| ProbeFailure::BadGrid(e.to_string()))?;
-            parsed.push(guidance.attention_map.apply(&grid).into_owned());
+            parsed.push(guidance.attention_map.apply(grid));
         }
         let mut masker = AttentionMasker::new();
         for (g, grid) in guided.iter_mut().zip(parsed) {

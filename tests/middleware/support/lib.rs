@@ -201,7 +201,7 @@ pub fn expected_frame_with(
         let grid =
             AttentionGrid::from_heads(1, spec.grid_rows as usize, spec.grid_cols as usize, &values)
                 .unwrap();
-        match attention_mask(&map.apply(&grid), w, h).unwrap() {
+        match attention_mask(&map.apply(grid), w, h).unwrap() {
             MaskOutcome::Applied(m) => blend(&mut frame, &m, DEFAULT_BACKGROUND).unwrap(),
             MaskOutcome::NotApplicable(n) => panic!("attention not applicable: {n}"),
         }

@@ -183,25 +183,19 @@ def _reference() -> Any:
 
 def oracle_guided(env: Any, obs: Any, grid: int = 8, sigma_patches: float = 1.0) -> Any:
     """``obs.image`` greyed with the attention-mask formula on an ideal map of the target."""
-    u, v = obs.camera.project(env.object_pos(env.scene.target.name))
-    return _ideal_guided(obs.image, float(u), float(v), grid, sigma_patches)
-
-
-def _ideal_guided(image: Any, u: float, v: float, grid: int, sigma_patches: float) -> Any:
-    """``image`` greyed with the attention-mask formula on a Gaussian map centred on pixel (u, v)."""
     ref = _reference()
-    obs_image = image
-    h, w = image.shape[:2]
+    h, w = obs.image.shape[:2]
+    u, v = obs.camera.project(env.object_pos(env.scene.target.name))
     centres_x = (np.arange(grid) + 0.5) * (w / grid) - 0.5
     centres_y = (np.arange(grid) + 0.5) * (h / grid) - 0.5
     if not (np.isfinite(u) and np.isfinite(v)):
-        return obs_image
+        return obs.image
     ideal = np.exp(-0.5 * (((centres_y[:, None] - v) / (sigma_patches * h / grid)) ** 2
                            + ((centres_x[None, :] - u) / (sigma_patches * w / grid)) ** 2))
     try:
-        return ref.blend(obs_image, ref.attention_mask(ideal, h, w))
+        return ref.blend(obs.image, ref.attention_mask(ideal, h, w))
     except ref.NotApplicable:  # the target is far outside the frame: the map is flat, as the server would not guide
-        return obs_image
+        return obs.image
     except Exception as e:  # the reference's own exception types do not unpickle in the parent
         raise RuntimeError(f"oracle mask: {type(e).__name__}: {e}") from None
 

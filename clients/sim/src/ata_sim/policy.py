@@ -218,6 +218,10 @@ class VlaPolicy(nn.Module):
         self.state = nn.Sequential(nn.Linear(cfg.state_dim, d), nn.GELU(), nn.Linear(d, d))
         self.readout = nn.Parameter(torch.randn(1, 1, d) * 0.02)
         self.observer = nn.Parameter(torch.randn(1, 1, d) * 0.02) if cfg.observer else None
+        if cfg.observer:  # no query but the observer's own sees the observer
+            hide = torch.zeros(cfg.seq_len, cfg.seq_len)
+            hide[:-1, -1] = MASK_BIAS
+            self.register_buffer("observer_hide", hide, persistent=False)
         self.blocks = nn.ModuleList([Block(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.layers)])
         self.norm = nn.LayerNorm(d)
         self.head = nn.Linear(d, cfg.horizon * cfg.action_dim)
@@ -269,10 +273,8 @@ class VlaPolicy(nn.Module):
             [torch.zeros(b, cfg.image_tokens, dtype=x.dtype), pad, torch.zeros(b, tail, dtype=x.dtype)],
             dim=1,
         )[:, None, None, :]
-        if self.observer is not None:  # no query but the observer's own sees the observer
-            hide = torch.zeros(cfg.seq_len, cfg.seq_len, dtype=x.dtype)
-            hide[:-1, -1] = MASK_BIAS
-            bias = bias + hide
+        if self.observer is not None:
+            bias = bias + self.observer_hide
         rows = []
         for block in self.blocks:
             x, row = block(x, bias)

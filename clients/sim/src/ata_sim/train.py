@@ -298,28 +298,31 @@ def train(
     val_eps = set(rng.choice(data.episodes, size=val_episodes, replace=False).tolist()) if val_episodes else set()
     is_val = np.isin(data.episode_of, list(val_eps))
     train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
-    tokens = np.stack([tokenize(t, cfg.instruction_tokens) for t in data.instructions])
-    attn_tokens = (np.stack([tokenize(t, cfg.instruction_tokens) for t in attn_data.instructions])
-                   if attn_data is not None else None)
+    def instruction_ids(demos: DemoSet) -> npt.NDArray[np.int64]:
+        return np.stack([tokenize(t, cfg.instruction_tokens) for t in demos.instructions])
+
+    tokens = instruction_ids(data)
+    attn_tokens = instruction_ids(attn_data) if attn_data is not None else None
     scale = torch.tensor(cfg.action_scale)
 
     def batch_tensors(idx: npt.NDArray[np.int64], aug: bool) -> tuple[torch.Tensor, ...]:
         x, ids, st, target, uv, _, _ = raw_batch(idx, aug)
         return _normalise(x, cfg), ids, st, target, uv
 
-    def raw_batch(idx: npt.NDArray[np.int64], aug: bool) -> tuple[torch.Tensor, ...]:
+    def raw_batch(idx: npt.NDArray[np.int64], aug: bool, src: DemoSet = data,
+                  src_tokens: npt.NDArray[np.int64] = tokens) -> tuple[torch.Tensor, ...]:
         """Images in 0..1 (augmented), tokens, state, target chunk, aux target, frame target, shift."""
-        imgs = torch.from_numpy(data.images[idx])
+        imgs = torch.from_numpy(src.images[idx])
         if aug:
             x, moved = augment(imgs, shift, gen)
         else:
             x, moved = imgs.permute(0, 3, 1, 2).float() / 255.0, torch.zeros(len(idx), 2)
-        ids = torch.from_numpy(tokens[data.episode_of[idx]])
-        st = torch.from_numpy(data.states[idx])
-        target = torch.from_numpy(data.chunk(idx, cfg.horizon)) / scale
+        ids = torch.from_numpy(src_tokens[src.episode_of[idx]])
+        st = torch.from_numpy(src.states[idx])
+        target = torch.from_numpy(src.chunk(idx, cfg.horizon)) / scale
         to_uv = moved * (2.0 / (cfg.image_size - 1))
-        uv = torch.from_numpy(data.target_uv[data.episode_of[idx]]) + to_uv
-        frame_uv = torch.from_numpy(data.frame_uv[idx]) + to_uv
+        uv = torch.from_numpy(src.target_uv[src.episode_of[idx]]) + to_uv
+        frame_uv = torch.from_numpy(src.frame_uv[idx]) + to_uv
         return x, ids, st, target, uv, frame_uv, moved
 
     def guide(x: torch.Tensor, ids: torch.Tensor, st: torch.Tensor, idx: npt.NDArray[np.int64],
@@ -352,10 +355,7 @@ def train(
         """The localisation term on a batch of ``attn_data`` (shift/jitter augmented)."""
         assert attn_data is not None and attn_tokens is not None
         idx = rng.integers(0, len(attn_data), size=attn_batch)
-        x, moved = augment(torch.from_numpy(attn_data.images[idx]), shift, gen)
-        ids = torch.from_numpy(attn_tokens[attn_data.episode_of[idx]])
-        st = torch.from_numpy(attn_data.states[idx])
-        frame_uv = torch.from_numpy(attn_data.frame_uv[idx]) + moved * (2.0 / (cfg.image_size - 1))
+        x, ids, st, _, _, frame_uv, _ = raw_batch(idx, True, attn_data, attn_tokens)
         _, rows, _ = model.forward_train(_normalise(x, cfg), ids, st)
         return localisation_loss(rows, layer, attention_target(frame_uv, cfg.grid, cfg.image_size, attn_sigma))
 
