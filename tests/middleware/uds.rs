@@ -1,5 +1,6 @@
-//! A co-located policy server on a Unix-domain socket: the mock backend (a real process,
-//! `--unix PATH`) and `ata serve --backend unix:///PATH` (a real process). A whole guided
+//! A co-located policy server on a Unix-domain socket, over gRPC and over ata's IPC protocol:
+//! the mock backend (a real process, `--unix PATH` / `--ipc PATH`) and `ata serve --backend
+//! unix:///PATH` / `ipc:///PATH` (a real process). A whole guided
 //! episode goes through; every action chunk is the one the mock computes for the core's
 //! guided frame. Then the errors: with nothing at the socket path the middleware answers
 //! UNAVAILABLE naming the path; after the backend is killed, UNAVAILABLE too, and once it is
@@ -51,21 +52,49 @@ async fn act_stateless(
     client.act(request).await.map(tonic::Response::into_inner)
 }
 
-fn unix_uri(path: &Path) -> String {
-    format!("unix://{}", path.display())
+/// How the policy server is reached on its socket.
+#[derive(Clone, Copy)]
+enum Transport {
+    /// gRPC over the Unix-domain socket (`unix://`).
+    Grpc,
+    /// ata's IPC protocol (`ipc://`).
+    Ipc,
+}
+
+impl Transport {
+    fn uri(self, path: &Path) -> String {
+        match self {
+            Self::Grpc => format!("unix://{}", path.display()),
+            Self::Ipc => format!("ipc://{}", path.display()),
+        }
+    }
+
+    fn mock_args(self, path: &Path) -> Vec<String> {
+        let flag = match self {
+            Self::Grpc => "--unix",
+            Self::Ipc => "--ipc",
+        };
+        vec![flag.into(), path.display().to_string()]
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_guided_episode_through_a_unix_socket_backend() {
+    guided_episode_then_restart(Transport::Grpc).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_guided_episode_through_an_ipc_backend() {
+    guided_episode_then_restart(Transport::Ipc).await;
+}
+
+async fn guided_episode_then_restart(transport: Transport) {
     let dir = tempfile::tempdir().unwrap();
     let socket = dir.path().join("policy.sock");
-    let mut backend = ListeningProcess::spawn(
-        "mock backend",
-        MOCK_BIN,
-        &["--unix".into(), socket.display().to_string()],
-    );
-    assert_eq!(backend.at, unix_uri(&socket));
-    let middleware = serve(&unix_uri(&socket));
+    let mut backend =
+        ListeningProcess::spawn("mock backend", MOCK_BIN, &transport.mock_args(&socket));
+    assert_eq!(backend.at, transport.uri(&socket));
+    let middleware = serve(&transport.uri(&socket));
     let mut client = client(&middleware).await;
     wait_health(&connect(middleware.at.parse().unwrap()).await, "", ServingStatus::Serving).await;
 
@@ -122,11 +151,7 @@ async fn a_guided_episode_through_a_unix_socket_backend() {
 
     // Restarted on the same path (the killed server left its socket file behind): the
     // middleware reconnects and serves again.
-    let _backend = ListeningProcess::spawn(
-        "mock backend",
-        MOCK_BIN,
-        &["--unix".into(), socket.display().to_string()],
-    );
+    let _backend = ListeningProcess::spawn("mock backend", MOCK_BIN, &transport.mock_args(&socket));
     wait_health(&connect(middleware.at.parse().unwrap()).await, "", ServingStatus::Serving).await;
     let sent = observation(9);
     let reply = act_stateless(&mut client, sent.clone(), 1).await.unwrap();
@@ -135,9 +160,18 @@ async fn a_guided_episode_through_a_unix_socket_backend() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_missing_socket_is_unavailable_naming_the_path() {
+    missing_socket(Transport::Grpc, "unix:").await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_missing_ipc_socket_is_unavailable_naming_the_path() {
+    missing_socket(Transport::Ipc, "ipc:").await;
+}
+
+async fn missing_socket(transport: Transport, bare_scheme: &str) {
     let dir = tempfile::tempdir().unwrap();
     let socket = dir.path().join("nobody-listens-here.sock");
-    let middleware = serve(&unix_uri(&socket));
+    let middleware = serve(&transport.uri(&socket));
     let mut client = client(&middleware).await;
     let channel = connect(middleware.at.parse().unwrap()).await;
     assert_eq!(health(&channel, "").await, Some(ServingStatus::NotServing));
@@ -145,9 +179,10 @@ async fn a_missing_socket_is_unavailable_naming_the_path() {
     assert_eq!(err.code(), Code::Unavailable, "{err}");
     let path = socket.display().to_string();
     assert!(err.message().contains(&path), "{:?} does not name {path}", err.message());
-    // A bad `unix:` address is refused at start-up, naming the setting.
-    let out = Command::new(SERVE_BIN).args(["--backend", "unix:"]).output().unwrap();
+    // A bad address is refused at start-up, naming the setting and the expected form.
+    let out = Command::new(SERVE_BIN).args(["--backend", bare_scheme]).output().unwrap();
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("backend") && stderr.contains("unix:///"), "{stderr}");
+    let form = format!("{bare_scheme}///");
+    assert!(stderr.contains("backend") && stderr.contains(&form), "{stderr}");
 }

@@ -245,49 +245,68 @@ impl GrpcBackend {
         F: Fn(PolicyBackendClient<Transport>, tonic::Request<Req>) -> Fut,
         Fut: Future<Output = Result<tonic::Response<Resp>, tonic::Status>>,
     {
-        let mut attempt = 0u32;
-        loop {
-            // The caller's remaining time (crate::deadline) caps each attempt's deadline.
-            let left = crate::deadline::remaining();
-            let (timeout, capped) = match left {
-                Some(left) if left < self.options.timeout => (left, true),
-                _ => (self.options.timeout, false),
-            };
-            if timeout.is_zero() {
-                return Err(BackendError::DeadlineExceeded(format!(
-                    "{method} at {}: the caller's deadline passed before attempt {}",
-                    self.target,
-                    attempt + 1
-                )));
-            }
+        call_with_retries(&self.options, &self.target, method, |timeout| {
             let mut request = tonic::Request::new(message.clone());
             request.set_timeout(timeout);
-            let error = match tokio::time::timeout(timeout, f(self.client.clone(), request)).await {
-                Ok(Ok(response)) => return Ok(response.into_inner()),
-                Ok(Err(status)) => status_to_error(&status),
-                Err(_) => BackendError::DeadlineExceeded(format!(
-                    "{method} at {}: no answer within {timeout:?}{}",
-                    self.target,
-                    if capped { " (the caller's remaining deadline)" } else { "" }
-                )),
-            };
-            let wait = self.options.backoff(attempt);
-            let time_for_retry = crate::deadline::remaining().is_none_or(|left| left > wait);
-            if error.is_retryable() && attempt < self.options.retries && time_for_retry {
-                tracing::debug!(method, attempt, ?wait, %error, "retrying backend call");
-                tokio::time::sleep(wait).await;
-                attempt += 1;
-                continue;
-            }
-            return Err(match error {
-                BackendError::Unavailable(m) => BackendError::Unavailable(format!(
-                    "{method} at {} failed after {} attempt(s): {m}",
-                    self.target,
-                    attempt + 1
-                )),
-                other => other,
-            });
+            let call = f(self.client.clone(), request);
+            async move { call.await.map(tonic::Response::into_inner).map_err(|s| status_to_error(&s)) }
+        })
+        .await
+    }
+}
+
+/// Runs a backend call with `options`' deadline and retry policy: each attempt gets
+/// `options.timeout` (capped by the caller's remaining [`crate::deadline`]), is passed that
+/// timeout (to send on), and is abandoned with DEADLINE_EXCEEDED when it runs past it;
+/// UNAVAILABLE answers are retried `options.retries` times with [`GrpcBackendOptions::backoff`]
+/// while the caller's deadline leaves time. Shared by every transport to a remote backend.
+pub async fn call_with_retries<T, F, Fut>(
+    options: &GrpcBackendOptions,
+    target: &str,
+    method: &'static str,
+    mut attempt_once: F,
+) -> Result<T, BackendError>
+where
+    F: FnMut(Duration) -> Fut,
+    Fut: Future<Output = Result<T, BackendError>>,
+{
+    let mut attempt = 0u32;
+    loop {
+        // The caller's remaining time (crate::deadline) caps each attempt's deadline.
+        let left = crate::deadline::remaining();
+        let (timeout, capped) = match left {
+            Some(left) if left < options.timeout => (left, true),
+            _ => (options.timeout, false),
+        };
+        if timeout.is_zero() {
+            return Err(BackendError::DeadlineExceeded(format!(
+                "{method} at {target}: the caller's deadline passed before attempt {}",
+                attempt + 1
+            )));
         }
+        let error = match tokio::time::timeout(timeout, attempt_once(timeout)).await {
+            Ok(Ok(out)) => return Ok(out),
+            Ok(Err(error)) => error,
+            Err(_) => BackendError::DeadlineExceeded(format!(
+                "{method} at {target}: no answer within {timeout:?}{}",
+                if capped { " (the caller's remaining deadline)" } else { "" }
+            )),
+        };
+        let wait = options.backoff(attempt);
+        let time_for_retry = crate::deadline::remaining().is_none_or(|left| left > wait);
+        if error.is_retryable() && attempt < options.retries && time_for_retry {
+            tracing::debug!(method, attempt, ?wait, %error, "retrying backend call");
+            tokio::time::sleep(wait).await;
+            attempt += 1;
+            continue;
+        }
+        return Err(match error {
+            BackendError::Unavailable(m) => BackendError::Unavailable(format!(
+                "{method} at {target} failed after {} attempt(s): {m}",
+                attempt + 1
+            )),
+            other => other,
+        });
     }
 }
 

@@ -17,7 +17,7 @@ pub mod net;
 mod server;
 mod status;
 
-pub use client::{BackendTls, GrpcBackend, GrpcBackendOptions};
+pub use client::{BackendTls, GrpcBackend, GrpcBackendOptions, call_with_retries};
 pub use convert::DecodeLimits;
 #[cfg(unix)]
 pub use server::serve_backend_unix;

@@ -12,7 +12,10 @@
 //!    still reaches the middleware over TCP; the direct-over-UDS baseline is printed too.
 //!    Added = path − baseline. (d) a bare forwarder (`PolicyBackend` served over a
 //!    `GrpcBackend`, no sessions, guidance or metrics) on the middleware's runtime: the cost of
-//!    the extra hop by itself, which bounds what any proxy can add from below.
+//!    the extra hop by itself, which bounds what any proxy can add from below. (e) proxy over
+//!    IPC: the middleware reaches the same policy server over ata's IPC protocol
+//!    (`--backend ipc:///path`: the backend messages as frames on a Unix socket, no HTTP/2);
+//!    the client still reaches the middleware over gRPC/TCP.
 //! 2. Guided-step throughput: 64 concurrent episodes, attention guidance on every step
 //!    (probe + mask + blend) plus the action cone on step 0, with the in-process mock policy,
 //!    the 64 clients in the same process.
@@ -193,6 +196,24 @@ fn latency(samples: usize, threads: usize) {
         },
     ));
     let unix_target = format!("unix://{}", socket.display());
+    // And over ata's IPC protocol.
+    let ipc_socket = dir.join("policy.ipc");
+    let ipc_listener =
+        backend_rt.block_on(async { ata_backend_grpc::net::bind_unix(&ipc_socket) }).unwrap();
+    let (stop_ipc, ipc_stopped) = tokio::sync::oneshot::channel::<()>();
+    let ipc_server = backend_rt.spawn(ata_backend_ipc::serve_backend_ipc(
+        ipc_listener,
+        Arc::new(MockBackend::default()),
+        DecodeLimits::default(),
+        async {
+            let _ = ipc_stopped.await;
+        },
+    ));
+    let ipc_target = format!("ipc://{}", ipc_socket.display());
+    let ipc_backend = || {
+        ata_backend_ipc::IpcBackend::connect_lazy(&ipc_target, GrpcBackendOptions::default())
+            .unwrap()
+    };
     // Each caller gets its own client (and connection) to the TCP policy server.
     let tcp_backend = || {
         GrpcBackend::connect_lazy(&format!("http://{backend_addr}"), GrpcBackendOptions::default())
@@ -215,14 +236,15 @@ fn latency(samples: usize, threads: usize) {
     // (a) the middleware as a proxy in front of that server (TCP, then UDS); (b) the
     // middleware with the same policy embedded (the in-process backend, as the ONNX backend
     // runs). All unguided.
-    let (proxy, proxy_uds, embedded) = middleware_rt.block_on(async {
+    let (proxy, proxy_uds, proxy_ipc, embedded) = middleware_rt.block_on(async {
         let proxy = ata_server::start(bench_config(), Arc::new(tcp_backend())).await.unwrap();
         let remote_uds =
             GrpcBackend::connect_lazy(&unix_target, GrpcBackendOptions::default()).unwrap();
         let proxy_uds = ata_server::start(bench_config(), Arc::new(remote_uds)).await.unwrap();
+        let proxy_ipc = ata_server::start(bench_config(), Arc::new(ipc_backend())).await.unwrap();
         let embedded =
             ata_server::start(bench_config(), Arc::new(MockBackend::default())).await.unwrap();
-        (proxy, proxy_uds, embedded)
+        (proxy, proxy_uds, proxy_ipc, embedded)
     });
     let client_rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let s = client_rt.block_on(async {
@@ -232,6 +254,8 @@ fn latency(samples: usize, threads: usize) {
         let mut proxy_client = AtaServiceClient::new(channel(proxy.addr).await);
         let mut proxy_uds_client = AtaServiceClient::new(channel(proxy_uds.addr).await);
         let mut embedded_client = AtaServiceClient::new(channel(embedded.addr).await);
+        let mut proxy_ipc_client = AtaServiceClient::new(channel(proxy_ipc.addr).await);
+        let direct_ipc = ipc_backend();
         let data = frame(1);
         // The proxy's own client (GrpcBackend), called from this thread: separates what the
         // client library costs from what running inside the server costs.
@@ -259,7 +283,12 @@ fn latency(samples: usize, threads: usize) {
             proxy_client.act(act(i)).await.unwrap();
             proxy_uds_client.act(act(i)).await.unwrap();
             embedded_client.act(act(i)).await.unwrap();
+            proxy_ipc_client.act(act(i)).await.unwrap();
             let ctx = context(i);
+            direct_ipc
+                .predict(PredictRequest { observation: &domain_obs, context: &ctx })
+                .await
+                .unwrap();
             via_client
                 .predict(PredictRequest { observation: &domain_obs, context: &ctx })
                 .await
@@ -269,7 +298,7 @@ fn latency(samples: usize, threads: usize) {
         let inner = |r: &pb::ActResponse| {
             Duration::from_micros(r.guidance.as_ref().unwrap().timings.unwrap().predict_us)
         };
-        let mut s: [Vec<Duration>; 10] = Default::default();
+        let mut s: [Vec<Duration>; 13] = Default::default();
         for i in 0..samples as u64 {
             timed!(s[0], direct.info(pb::InfoRequest {}).await.unwrap());
             timed!(s[1], direct.predict(predict(i)).await.unwrap());
@@ -284,6 +313,10 @@ fn latency(samples: usize, threads: usize) {
             let request = PredictRequest { observation: &domain_obs, context: &ctx };
             timed!(s[8], via_client.predict(request).await.unwrap());
             timed!(s[9], forwarded.predict(predict(i)).await.unwrap());
+            let r = timed!(s[10], proxy_ipc_client.act(act(i)).await.unwrap().into_inner());
+            s[11].push(inner(&r));
+            let request = PredictRequest { observation: &domain_obs, context: &ctx };
+            timed!(s[12], direct_ipc.predict(request).await.unwrap());
         }
         s.map(Series)
     });
@@ -298,6 +331,9 @@ fn latency(samples: usize, threads: usize) {
         inner_uds,
         via,
         through_forwarder,
+        proxy_ipc_s,
+        inner_ipc,
+        direct_ipc_s,
     ] = s;
     println!(
         "unguided step, 224x224 RAW_RGB8, loopback, {samples} samples each ({threads} worker threads per server):"
@@ -321,13 +357,21 @@ fn latency(samples: usize, threads: usize) {
     via.show("the proxy's client (GrpcBackend) from the bench thread: Predict over TCP");
     proxy_uds_s.added(&direct, "proxy over UDS (vs direct TCP)");
     proxy_uds_s.added(&direct_uds, "proxy over UDS (vs direct UDS)");
+    println!("  co-located policy server over ata IPC (client -> middleware stays gRPC/TCP):");
+    proxy_ipc_s.show("middleware proxy over IPC: Act -> Predict");
+    inner_ipc.show("inside the proxy: its Predict over IPC");
+    direct_ipc_s.show("IpcBackend from the bench thread: Predict");
+    proxy_ipc_s.added(&direct, "proxy over IPC (vs direct gRPC)");
     middleware_rt.block_on(async {
         proxy.stop().await.unwrap();
         proxy_uds.stop().await.unwrap();
+        proxy_ipc.stop().await.unwrap();
         embedded.stop().await.unwrap();
     });
     let _ = stop_unix.send(());
     backend_rt.block_on(unix_server).unwrap().unwrap();
+    let _ = stop_ipc.send(());
+    backend_rt.block_on(ipc_server).unwrap().unwrap();
     let _ = std::fs::remove_dir_all(&dir);
 }
 

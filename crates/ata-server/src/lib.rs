@@ -5,6 +5,7 @@
 
 mod app;
 pub mod auth;
+mod backend_spec;
 pub mod config;
 pub mod error;
 pub mod guidance;

@@ -107,7 +107,7 @@ fn pool_from_config(
             }
             other => {
                 let name = match &other {
-                    BackendSpec::Grpc(uri) => uri.clone(),
+                    BackendSpec::Grpc(uri) | BackendSpec::Ipc(uri) => uri.clone(),
                     other => format!("{other:?}").to_lowercase(),
                 };
                 endpoints.push((name, backend_from_spec(&single_retry, other)?));
@@ -173,6 +173,9 @@ fn backend_from_spec(config: &Config, spec: BackendSpec) -> anyhow::Result<Arc<d
             Arc::new(MockBackend::new(mock))
         }
         BackendSpec::Grpc(uri) => Arc::new(GrpcBackend::connect_lazy(&uri, grpc_options(config)?)?),
+        BackendSpec::Ipc(uri) => {
+            Arc::new(ata_backend_ipc::IpcBackend::connect_lazy(&uri, grpc_options(config)?)?)
+        }
         BackendSpec::Onnx(path) => {
             let o = &config.onnx;
             let options = ata_backend_onnx::OnnxOptions {
@@ -461,8 +464,12 @@ pub struct MockBackendArgs {
     pub no_attention: bool,
     /// Serve on this Unix-domain socket instead of `--listen` (for a middleware on the same
     /// host: `ata serve --backend unix:///PATH`). A stale socket file is replaced.
-    #[arg(long, env = "ATA_MOCK_UNIX")]
+    #[arg(long, env = "ATA_MOCK_UNIX", conflicts_with = "ipc")]
     pub unix: Option<std::path::PathBuf>,
+    /// Serve over ata's IPC protocol on this Unix-domain socket instead of gRPC
+    /// (`ata serve --backend ipc:///PATH`). A stale socket file is replaced.
+    #[arg(long, env = "ATA_MOCK_IPC")]
+    pub ipc: Option<std::path::PathBuf>,
 }
 
 /// Runs the standalone mock backend until SIGINT/SIGTERM. Prints `listening on ADDR` on
@@ -492,9 +499,25 @@ pub fn mock_backend(args: MockBackendArgs) -> anyhow::Result<()> {
             .await
             .context("mock backend server failed");
         }
+        #[cfg(unix)]
+        if let Some(path) = &args.ipc {
+            let listener = ata_backend_grpc::net::bind_unix(path)
+                .with_context(|| format!("--ipc {}", path.display()))?;
+            println!("listening on ipc://{}", path.display());
+            use std::io::Write;
+            std::io::stdout().flush()?;
+            return ata_backend_ipc::serve_backend_ipc(
+                listener,
+                Arc::new(MockBackend::new(config)),
+                DecodeLimits::default(),
+                shutdown_signal(),
+            )
+            .await
+            .context("mock backend server failed");
+        }
         #[cfg(not(unix))]
-        if args.unix.is_some() {
-            anyhow::bail!("--unix: Unix-domain sockets need a Unix system");
+        if args.unix.is_some() || args.ipc.is_some() {
+            anyhow::bail!("--unix/--ipc: Unix-domain sockets need a Unix system");
         }
         let listener = ata_backend_grpc::net::bind(args.listen)
             .with_context(|| format!("binding {}", args.listen))?;

@@ -333,8 +333,18 @@ def serve(
     **server_kwargs: Any,
 ) -> None:
     """Serve ``policy`` until SIGINT/SIGTERM.  Prints ``listening on HOST:PORT`` once bound
-    (the actual port when ``address`` ends in ``:0``), like ``ata mock-backend``."""
-    server = BackendServer(policy, address, **server_kwargs).start()
+    (the actual port when ``address`` ends in ``:0``), like ``ata mock-backend``.  An
+    ``ipc:///path`` address serves ata's IPC protocol there instead of gRPC
+    (:class:`ata_client.ipc.IpcServer`; no ``health`` service)."""
+    from .ipc import IpcServer, ipc_path
+
+    server: BackendServer | IpcServer
+    path = ipc_path(address)
+    if path is not None:
+        server_kwargs.pop("health", None)
+        server = IpcServer(policy, path, **server_kwargs).start()
+    else:
+        server = BackendServer(policy, address, **server_kwargs).start()
     stop = threading.Event()
 
     def on_signal(signum: int, frame: Any) -> None:

@@ -476,7 +476,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--adapter", default=None, help="module:Class of a VlaAdapter (default: the action-head contract)"
     )
-    parser.add_argument("--listen", default="127.0.0.1:50052", help="host:port (0: a free port) or unix:///path")
+    parser.add_argument(
+        "--listen",
+        default="127.0.0.1:50052",
+        help="host:port (0: a free port), unix:///path (gRPC on a Unix socket) or ipc:///path (ata IPC)",
+    )
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtype", default="float32", choices=sorted(_DTYPES))
     parser.add_argument("--attn-implementation", default="sdpa", help="sdpa, eager or flash_attention_2")

@@ -1,0 +1,222 @@
+//! Serves any [`Backend`] over the ata IPC protocol on a Unix-domain socket.
+
+use std::future::Future;
+use std::io;
+use std::sync::Arc;
+use std::time::Duration;
+
+use ata_backend_core::Backend;
+use ata_backend_grpc::{BackendService, DEFAULT_MAX_MESSAGE_BYTES, DecodeLimits};
+use ata_proto::v1 as pb;
+use bytes::Bytes;
+use pb::policy_backend_server::PolicyBackend;
+use prost::Message;
+use tokio::io::AsyncWriteExt;
+use tokio::net::UnixStream;
+use tokio::net::unix::OwnedWriteHalf;
+use tokio::sync::{Mutex, mpsc, watch};
+use tonic::{Code, Status};
+
+use crate::wire::{self, HEADER_BYTES, Header, MAGIC, Method};
+
+/// How long a new connection may take to send the handshake.
+const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Serves `backend` on `listener` (bound with `ata_backend_grpc::net::bind_unix`) until
+/// `shutdown` resolves; then stops reading new calls, finishes the calls already read and
+/// removes the socket file. Observations are validated as by the gRPC adapter
+/// ([`BackendService`]), with the same error codes.
+pub async fn serve_backend_ipc(
+    listener: tokio::net::UnixListener,
+    backend: Arc<dyn Backend>,
+    limits: DecodeLimits,
+    shutdown: impl Future<Output = ()> + Send,
+) -> io::Result<()> {
+    let path = listener.local_addr().ok().and_then(|a| a.as_pathname().map(|p| p.to_path_buf()));
+    let service = Arc::new(BackendService::new(backend, limits));
+    let (stop, stopped) = watch::channel(false);
+    // Every connection and call holds a clone; `recv` returns `None` once all are done.
+    let (alive, mut all_done) = mpsc::channel::<()>(1);
+    tokio::pin!(shutdown);
+    let result = loop {
+        tokio::select! {
+            () = &mut shutdown => break Ok(()),
+            accepted = listener.accept() => match accepted {
+                Ok((stream, _)) => {
+                    ata_backend_grpc::net::unix_buffers(&stream);
+                    let connection = serve_connection(
+                        stream,
+                        Arc::clone(&service),
+                        stopped.clone(),
+                        alive.clone(),
+                    );
+                    tokio::spawn(connection);
+                }
+                Err(e) if is_transient(&e) => {
+                    tracing::warn!(error = %e, "ipc accept failed; retrying");
+                    tokio::time::sleep(Duration::from_millis(10)).await;
+                }
+                Err(e) => break Err(e),
+            },
+        }
+    };
+    drop(listener);
+    if let Some(path) = path {
+        let _ = std::fs::remove_file(path);
+    }
+    let _ = stop.send(true);
+    drop(alive);
+    let _ = all_done.recv().await;
+    result
+}
+
+fn is_transient(e: &io::Error) -> bool {
+    matches!(
+        e.kind(),
+        io::ErrorKind::ConnectionAborted
+            | io::ErrorKind::ConnectionReset
+            | io::ErrorKind::Interrupted
+    ) || e.raw_os_error().is_some_and(|code| code == 24 || code == 23) // EMFILE, ENFILE
+}
+
+/// One client connection: reads calls until the client closes, the stream breaks or the
+/// server stops; each call runs in its own task and answers on the shared writer.
+async fn serve_connection(
+    stream: UnixStream,
+    service: Arc<BackendService>,
+    mut stopped: watch::Receiver<bool>,
+    alive: mpsc::Sender<()>,
+) {
+    let (mut reader, mut writer) = stream.into_split();
+    let mut hello = [0u8; MAGIC.len()];
+    match tokio::time::timeout(
+        HANDSHAKE_TIMEOUT,
+        tokio::io::AsyncReadExt::read_exact(&mut reader, &mut hello),
+    )
+    .await
+    {
+        Ok(Ok(_)) if hello == MAGIC => {}
+        Ok(Ok(_)) => {
+            tracing::warn!(got = ?hello, "ipc: not an ata IPC v1 client; closing");
+            return;
+        }
+        Ok(Err(_)) | Err(_) => return,
+    }
+    if writer.write_all(&MAGIC).await.is_err() {
+        return;
+    }
+    let writer = Arc::new(Mutex::new(writer));
+    loop {
+        let header = tokio::select! {
+            biased;
+            _ = stopped.wait_for(|s| *s) => break,
+            h = wire::read_header(&mut reader) => h,
+        };
+        let header = match header {
+            Ok(Some(h)) => h,
+            Ok(None) => break,
+            Err(e) => {
+                tracing::debug!(error = %e, "ipc: connection ended");
+                break;
+            }
+        };
+        if header.len as usize > DEFAULT_MAX_MESSAGE_BYTES {
+            if wire::skip_body(&mut reader, header.len).await.is_err() {
+                break;
+            }
+            let status = Status::resource_exhausted(format!(
+                "request: {} bytes, over the server's {DEFAULT_MAX_MESSAGE_BYTES}-byte message limit",
+                header.len
+            ));
+            reply(&writer, header, Err(status)).await;
+            continue;
+        }
+        let body = match wire::read_body(&mut reader, header.len).await {
+            Ok(b) => b,
+            Err(_) => break,
+        };
+        let (service, writer, alive) = (Arc::clone(&service), Arc::clone(&writer), alive.clone());
+        tokio::spawn(async move {
+            // A panic in the backend becomes INTERNAL for this call, not a silent hang.
+            let answer = tokio::spawn(dispatch(service, header, body)).await.unwrap_or_else(|e| {
+                Err(Status::internal(format!("backend panicked while serving the call: {e}")))
+            });
+            reply(&writer, header, answer).await;
+            drop(alive);
+        });
+    }
+}
+
+/// Runs one call on the gRPC adapter, so validation and error mapping are the gRPC server's.
+async fn dispatch(
+    service: Arc<BackendService>,
+    header: Header,
+    body: Bytes,
+) -> Result<Bytes, Status> {
+    let method = Method::from_byte(header.method).ok_or_else(|| {
+        Status::unimplemented(format!("method: unknown method byte {}", header.method))
+    })?;
+    let deadline =
+        (header.timeout_us > 0).then(|| Duration::from_micros(u64::from(header.timeout_us)));
+    let call = async {
+        match method {
+            Method::Info => {
+                let r = service.info(request(decode::<pb::InfoRequest>(body)?, deadline)).await?;
+                Ok(r.into_inner().encode_to_vec())
+            }
+            Method::Predict => {
+                let r =
+                    service.predict(request(decode::<pb::PredictRequest>(body)?, deadline)).await?;
+                Ok(r.into_inner().encode_to_vec())
+            }
+            Method::Attention => {
+                let m = decode::<pb::AttentionRequest>(body)?;
+                let r = service.attention(request(m, deadline)).await?;
+                Ok(r.into_inner().encode_to_vec())
+            }
+        }
+    };
+    match deadline {
+        None => call.await.map(Bytes::from),
+        Some(d) => match tokio::time::timeout(d, call).await {
+            Ok(r) => r.map(Bytes::from),
+            Err(_) => Err(Status::deadline_exceeded(format!(
+                "{}: the call's {d:?} deadline passed in the backend",
+                method.name()
+            ))),
+        },
+    }
+}
+
+fn decode<M: Message + Default>(body: Bytes) -> Result<M, Status> {
+    M::decode(body)
+        .map_err(|e| Status::invalid_argument(format!("request: malformed protobuf: {e}")))
+}
+
+/// A tonic request carrying the frame's deadline as `grpc-timeout`, as a gRPC call would.
+fn request<M>(message: M, deadline: Option<Duration>) -> tonic::Request<M> {
+    let mut r = tonic::Request::new(message);
+    if let Some(d) = deadline {
+        r.set_timeout(d);
+    }
+    r
+}
+
+/// Writes the reply of `request`: the response message, or the status code and message.
+async fn reply(writer: &Mutex<OwnedWriteHalf>, request: Header, answer: Result<Bytes, Status>) {
+    let (code, body) = match answer {
+        Ok(body) => (Code::Ok, body),
+        Err(status) => (status.code(), Bytes::from(status.message().to_string())),
+    };
+    let Ok(len) = u32::try_from(body.len()) else {
+        let too_big =
+            Status::internal(format!("reply of {} bytes does not fit a frame", body.len()));
+        return Box::pin(reply(writer, request, Err(too_big))).await;
+    };
+    let header =
+        Header { call: request.call, method: request.method, code: code as u8, timeout_us: 0, len };
+    let head = header.encode();
+    let mut frame = bytes::Buf::chain(&head[..HEADER_BYTES], &body[..]);
+    // The client may be gone; its other calls then fail on their own.
+    let _ = writer.lock().await.write_all_buf(&mut frame).await;
+}
