@@ -1,9 +1,7 @@
 //! [`IpcBackend`]: a [`Backend`] that calls a policy server over the ata IPC protocol.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU32, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Mutex;
 use std::time::Duration;
 
 use ata_backend_core::{
@@ -20,8 +18,6 @@ use bytes::{Buf, Bytes};
 use prost::Message;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::UnixStream;
-use tokio::net::unix::OwnedWriteHalf;
-use tokio::sync::oneshot;
 
 use crate::wire::{self, Header, MAGIC, Method};
 
@@ -32,42 +28,14 @@ pub fn ipc_path(target: &str) -> Option<PathBuf> {
     Some(PathBuf::from(rest.strip_prefix("//").unwrap_or(rest)))
 }
 
-/// A reply frame's header and body, or why none came.
-type Reply = Result<(Header, Bytes), BackendError>;
+/// Most idle connections kept for reuse.
+const MAX_IDLE: usize = 64;
 
-/// Calls waiting for their reply on one connection.
-#[derive(Default)]
-struct Waiting {
-    /// False once the connection broke: no new call may wait on it.
-    open: bool,
-    calls: HashMap<u32, oneshot::Sender<Reply>>,
-}
-
-/// Closes `waiting` and fails every call still waiting with `why`.
-fn fail_all(waiting: &Mutex<Waiting>, why: &str) {
-    let calls = {
-        let mut w = waiting.lock().unwrap_or_else(|p| p.into_inner());
-        w.open = false;
-        std::mem::take(&mut w.calls)
-    };
-    for (_, tx) in calls {
-        let _ = tx.send(Err(BackendError::Unavailable(why.to_string())));
-    }
-}
-
-/// One connection: a writer shared by the calls and a reader task that hands each reply to
-/// its call.
+/// One connection, used by one call at a time: the calling task writes its request and reads
+/// its reply itself (no reader task, no hand-off between tasks).
 struct Connection {
-    writer: tokio::sync::Mutex<OwnedWriteHalf>,
-    waiting: Arc<Mutex<Waiting>>,
-    next_call: AtomicU32,
-    reader: tokio::task::JoinHandle<()>,
-}
-
-impl Drop for Connection {
-    fn drop(&mut self) {
-        self.reader.abort();
-    }
+    stream: UnixStream,
+    next_call: u32,
 }
 
 impl Connection {
@@ -92,54 +60,30 @@ impl Connection {
         let stream = tokio::time::timeout(timeout, handshake)
             .await
             .map_err(|_| down(format!("no connection within {timeout:?}")))??;
-        let (mut reader, writer) = stream.into_split();
-        let waiting = Arc::new(Mutex::new(Waiting { open: true, ..Waiting::default() }));
-        let for_reader = Arc::clone(&waiting);
-        let reader = tokio::spawn(async move {
-            let why = loop {
-                let header = match wire::read_header(&mut reader).await {
-                    Ok(Some(h)) => h,
-                    Ok(None) => break "the server closed the connection".to_string(),
-                    Err(e) => break format!("reading a reply: {e}"),
-                };
-                let body = match wire::read_body(&mut reader, header.len).await {
-                    Ok(b) => b,
-                    Err(e) => break format!("reading a reply: {e}"),
-                };
-                let tx =
-                    for_reader.lock().unwrap_or_else(|p| p.into_inner()).calls.remove(&header.call);
-                // No one waiting: the call gave up (its deadline) before the reply came.
-                if let Some(tx) = tx {
-                    let _ = tx.send(Ok((header, body)));
-                }
-            };
-            fail_all(&for_reader, &why);
-        });
-        Ok(Self {
-            writer: tokio::sync::Mutex::new(writer),
-            waiting,
-            next_call: AtomicU32::new(1),
-            reader,
-        })
+        Ok(Self { stream, next_call: 1 })
     }
 
-    fn is_open(&self) -> bool {
-        self.waiting.lock().unwrap_or_else(|p| p.into_inner()).open
+    /// Whether the server closed this idle connection (or sent something unasked).
+    fn is_stale(&self) -> bool {
+        let mut probe = [0u8; 1];
+        !matches!(
+            self.stream.try_read(&mut probe),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock
+        )
     }
 
-    /// Sends one request frame and waits for its reply.
-    async fn call(&self, method: Method, body: &[u8], timeout: Duration) -> Reply {
-        let call = self.next_call.fetch_add(1, Ordering::Relaxed);
-        let (tx, rx) = oneshot::channel();
-        {
-            let mut w = self.waiting.lock().unwrap_or_else(|p| p.into_inner());
-            if !w.open {
-                return Err(BackendError::Unavailable("the connection closed".into()));
-            }
-            w.calls.insert(call, tx);
-        }
-        // Forgets the call however this future ends (reply, error, deadline).
-        let _forget = Forget { waiting: &self.waiting, call };
+    /// Sends one request frame and reads its reply (refusing one over `max_reply` bytes). An
+    /// I/O failure leaves the connection unusable (the caller drops it); so does dropping this
+    /// future part-way (a deadline).
+    async fn call(
+        &mut self,
+        method: Method,
+        body: &[u8],
+        timeout: Duration,
+        max_reply: usize,
+    ) -> Result<(Header, Bytes), BackendError> {
+        let call = self.next_call;
+        self.next_call = self.next_call.wrapping_add(1);
         let len = u32::try_from(body.len()).map_err(|_| {
             BackendError::Overloaded(format!(
                 "{} request of {} bytes does not fit a frame",
@@ -147,66 +91,51 @@ impl Connection {
                 body.len()
             ))
         })?;
-        let header = Header {
-            call,
-            method: method.byte(),
-            code: 0,
-            timeout_us: wire::timeout_micros(timeout),
-            len,
+        let timeout_us = wire::timeout_micros(timeout);
+        let header = Header { call, method: method.byte(), code: 0, timeout_us, len }.encode();
+        let broken = |what: &str, e: std::io::Error| {
+            BackendError::Unavailable(format!("{} ({what}): {e}", method.name()))
+        };
+        let mut frame = Buf::chain(&header[..], body);
+        self.stream.write_all_buf(&mut frame).await.map_err(|e| broken("sending", e))?;
+        let reply = wire::read_header(&mut self.stream).await.map_err(|e| broken("reading", e))?;
+        let reply = reply.ok_or_else(|| {
+            BackendError::Unavailable(format!(
+                "{}: the server closed the connection",
+                method.name()
+            ))
+        })?;
+        if reply.call != call || reply.method != method.byte() {
+            return Err(BackendError::Internal(format!(
+                "{} (call {call}) was answered as call {} method {}: the server is out of step",
+                method.name(),
+                reply.call,
+                reply.method
+            )));
         }
-        .encode();
-        {
-            let mut writer = self.writer.lock().await;
-            // A write cut short (this call's deadline) leaves half a frame: the stream is
-            // then unusable, so the connection is closed for new calls.
-            let mut torn = Torn { waiting: &self.waiting, armed: true };
-            let mut frame = Buf::chain(&header[..], body);
-            let written = writer.write_all_buf(&mut frame).await;
-            torn.armed = false;
-            if let Err(e) = written {
-                fail_all(&self.waiting, &format!("sending a request: {e}"));
-                return Err(BackendError::Unavailable(format!("sending {}: {e}", method.name())));
-            }
+        if reply.len as usize > max_reply {
+            return Err(BackendError::Internal(format!(
+                "{} reply is {} bytes, over the {max_reply}-byte message limit",
+                method.name(),
+                reply.len
+            )));
         }
-        rx.await.unwrap_or_else(|_| Err(BackendError::Unavailable("the connection closed".into())))
-    }
-}
-
-struct Forget<'a> {
-    waiting: &'a Mutex<Waiting>,
-    call: u32,
-}
-
-impl Drop for Forget<'_> {
-    fn drop(&mut self) {
-        self.waiting.lock().unwrap_or_else(|p| p.into_inner()).calls.remove(&self.call);
-    }
-}
-
-struct Torn<'a> {
-    waiting: &'a Mutex<Waiting>,
-    armed: bool,
-}
-
-impl Drop for Torn<'_> {
-    fn drop(&mut self) {
-        if self.armed {
-            fail_all(self.waiting, "a request was cut off mid-frame");
-        }
+        let body =
+            wire::read_body(&mut self.stream, reply.len).await.map_err(|e| broken("reading", e))?;
+        Ok((reply, body))
     }
 }
 
 /// A policy server on this host, over the ata IPC protocol (`ipc:///path/to.sock`): the
 /// `ata.v1.PolicyBackend` messages as length-prefixed frames on a Unix-domain socket, with
-/// the deadlines, reconnection and bounded retries of [`ata_backend_grpc::GrpcBackend`]. One
-/// connection carries every concurrent call; it opens on the first call and again on the next
-/// call after it broke.
+/// the deadlines, reconnection and bounded retries of [`ata_backend_grpc::GrpcBackend`]. Each
+/// call has a connection to itself: an idle one from the pool (up to 64 are kept) or a new
+/// one; a connection that failed or whose call was abandoned is closed, not reused.
 pub struct IpcBackend {
     path: PathBuf,
     target: String,
     options: GrpcBackendOptions,
-    current: Mutex<Option<Arc<Connection>>>,
-    connecting: tokio::sync::Mutex<()>,
+    idle: Mutex<Vec<Connection>>,
 }
 
 impl std::fmt::Debug for IpcBackend {
@@ -227,8 +156,7 @@ impl IpcBackend {
             target: format!("ipc://{}", path.display()),
             path,
             options,
-            current: Mutex::new(None),
-            connecting: tokio::sync::Mutex::new(()),
+            idle: Mutex::new(Vec::new()),
         })
     }
 
@@ -237,26 +165,23 @@ impl IpcBackend {
         &self.target
     }
 
-    fn open_connection(&self) -> Option<Arc<Connection>> {
-        self.current
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .as_ref()
-            .filter(|c| c.is_open())
-            .cloned()
+    /// An idle connection that is still open, or a new one.
+    async fn connection(&self) -> Result<Connection, BackendError> {
+        loop {
+            let idle = self.idle.lock().unwrap_or_else(|p| p.into_inner()).pop();
+            match idle {
+                Some(c) if c.is_stale() => continue,
+                Some(c) => return Ok(c),
+                None => return Connection::open(&self.path, self.options.connect_timeout).await,
+            }
+        }
     }
 
-    async fn connection(&self) -> Result<Arc<Connection>, BackendError> {
-        if let Some(c) = self.open_connection() {
-            return Ok(c);
+    fn put_back(&self, connection: Connection) {
+        let mut idle = self.idle.lock().unwrap_or_else(|p| p.into_inner());
+        if idle.len() < MAX_IDLE {
+            idle.push(connection);
         }
-        let _one_at_a_time = self.connecting.lock().await;
-        if let Some(c) = self.open_connection() {
-            return Ok(c);
-        }
-        let c = Arc::new(Connection::open(&self.path, self.options.connect_timeout).await?);
-        *self.current.lock().unwrap_or_else(|p| p.into_inner()) = Some(Arc::clone(&c));
-        Ok(c)
     }
 
     async fn call<Req: Message, Resp: Message + Default>(
@@ -264,52 +189,33 @@ impl IpcBackend {
         method: Method,
         message: &Req,
     ) -> Result<Resp, BackendError> {
+        let max = self.options.max_message_bytes;
         let body = message.encode_to_vec();
-        if body.len() > self.options.max_message_bytes {
+        if body.len() > max {
             return Err(BackendError::Overloaded(format!(
-                "{} request is {} bytes, over the {}-byte message limit",
+                "{} request is {} bytes, over the {max}-byte message limit",
                 method.name(),
                 body.len(),
-                self.options.max_message_bytes
             )));
         }
-        let (header, reply) =
-            call_with_retries(&self.options, &self.target, method.name(), |timeout| {
-                let body = &body;
-                async move {
-                    let (header, reply) =
-                        self.connection().await?.call(method, body, timeout).await?;
-                    if header.code != 0 {
-                        let message = String::from_utf8_lossy(&reply).into_owned();
-                        return Err(status_to_error(&tonic::Status::new(
-                            tonic::Code::from(i32::from(header.code)),
-                            message,
-                        )));
-                    }
-                    Ok((header, reply))
+        let mut reply = call_with_retries(&self.options, &self.target, method.name(), |timeout| {
+            let body = &body;
+            async move {
+                let mut connection = self.connection().await?;
+                let (header, reply) = connection.call(method, body, timeout, max).await?;
+                self.put_back(connection);
+                if header.code != 0 {
+                    let message = String::from_utf8_lossy(&reply).into_owned();
+                    let code = tonic::Code::from(i32::from(header.code));
+                    return Err(status_to_error(&tonic::Status::new(code, message)));
                 }
-            })
-            .await?;
-        if header.method != method.byte() {
-            return Err(BackendError::Internal(format!(
-                "{} answered with method byte {} (a mismatched reply)",
-                method.name(),
-                header.method
-            )));
-        }
-        if reply.len() > self.options.max_message_bytes {
-            return Err(BackendError::Internal(format!(
-                "{} reply is {} bytes, over the {}-byte message limit",
-                method.name(),
-                reply.len(),
-                self.options.max_message_bytes
-            )));
-        }
-        let mut reply = reply;
-        let out = Resp::decode(&mut reply).map_err(|e| {
+                Ok(reply)
+            }
+        })
+        .await?;
+        Resp::decode(&mut reply).map_err(|e| {
             BackendError::Internal(format!("{} reply: malformed protobuf: {e}", method.name()))
-        })?;
-        Ok(out)
+        })
     }
 }
 

@@ -2,6 +2,7 @@
 
 use std::future::Future;
 use std::io;
+use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -9,12 +10,12 @@ use ata_backend_core::Backend;
 use ata_backend_grpc::{BackendService, DEFAULT_MAX_MESSAGE_BYTES, DecodeLimits};
 use ata_proto::v1 as pb;
 use bytes::Bytes;
+use futures_util::FutureExt;
 use pb::policy_backend_server::PolicyBackend;
 use prost::Message;
-use tokio::io::AsyncWriteExt;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::UnixStream;
-use tokio::net::unix::OwnedWriteHalf;
-use tokio::sync::{Mutex, mpsc, watch};
+use tokio::sync::{mpsc, watch};
 use tonic::{Code, Status};
 
 use crate::wire::{self, HEADER_BYTES, Header, MAGIC, Method};
@@ -80,21 +81,16 @@ fn is_transient(e: &io::Error) -> bool {
 }
 
 /// One client connection: reads calls until the client closes, the stream breaks or the
-/// server stops; each call runs in its own task and answers on the shared writer.
+/// server stops, and answers each before reading the next (the client opens a connection per
+/// concurrent call), so a call runs in the task that read it.
 async fn serve_connection(
-    stream: UnixStream,
+    mut stream: UnixStream,
     service: Arc<BackendService>,
     mut stopped: watch::Receiver<bool>,
     alive: mpsc::Sender<()>,
 ) {
-    let (mut reader, mut writer) = stream.into_split();
     let mut hello = [0u8; MAGIC.len()];
-    match tokio::time::timeout(
-        HANDSHAKE_TIMEOUT,
-        tokio::io::AsyncReadExt::read_exact(&mut reader, &mut hello),
-    )
-    .await
-    {
+    match tokio::time::timeout(HANDSHAKE_TIMEOUT, stream.read_exact(&mut hello)).await {
         Ok(Ok(_)) if hello == MAGIC => {}
         Ok(Ok(_)) => {
             tracing::warn!(got = ?hello, "ipc: not an ata IPC v1 client; closing");
@@ -102,15 +98,14 @@ async fn serve_connection(
         }
         Ok(Err(_)) | Err(_) => return,
     }
-    if writer.write_all(&MAGIC).await.is_err() {
+    if stream.write_all(&MAGIC).await.is_err() {
         return;
     }
-    let writer = Arc::new(Mutex::new(writer));
     loop {
         let header = tokio::select! {
             biased;
             _ = stopped.wait_for(|s| *s) => break,
-            h = wire::read_header(&mut reader) => h,
+            h = wire::read_header(&mut stream) => h,
         };
         let header = match header {
             Ok(Some(h)) => h,
@@ -120,39 +115,33 @@ async fn serve_connection(
                 break;
             }
         };
-        if header.len as usize > DEFAULT_MAX_MESSAGE_BYTES {
-            if wire::skip_body(&mut reader, header.len).await.is_err() {
+        let answer = if header.len as usize > DEFAULT_MAX_MESSAGE_BYTES {
+            if wire::skip_body(&mut stream, header.len).await.is_err() {
                 break;
             }
-            let status = Status::resource_exhausted(format!(
-                "request: {} bytes, over the server's {DEFAULT_MAX_MESSAGE_BYTES}-byte message limit",
+            Err(Status::resource_exhausted(format!(
+                "request: {} bytes, over the server's {DEFAULT_MAX_MESSAGE_BYTES}-byte message \
+                 limit",
                 header.len
-            ));
-            reply(&writer, header, Err(status)).await;
-            continue;
-        }
-        let body = match wire::read_body(&mut reader, header.len).await {
-            Ok(b) => b,
-            Err(_) => break,
+            )))
+        } else {
+            let Ok(body) = wire::read_body(&mut stream, header.len).await else {
+                break;
+            };
+            // A panic in the backend becomes INTERNAL for this call, not a dropped connection.
+            AssertUnwindSafe(dispatch(&service, header, body)).catch_unwind().await.unwrap_or_else(
+                |_| Err(Status::internal("the backend panicked while serving the call")),
+            )
         };
-        let (service, writer, alive) = (Arc::clone(&service), Arc::clone(&writer), alive.clone());
-        tokio::spawn(async move {
-            // A panic in the backend becomes INTERNAL for this call, not a silent hang.
-            let answer = tokio::spawn(dispatch(service, header, body)).await.unwrap_or_else(|e| {
-                Err(Status::internal(format!("backend panicked while serving the call: {e}")))
-            });
-            reply(&writer, header, answer).await;
-            drop(alive);
-        });
+        if reply(&mut stream, header, answer).await.is_err() {
+            break;
+        }
     }
+    drop(alive);
 }
 
 /// Runs one call on the gRPC adapter, so validation and error mapping are the gRPC server's.
-async fn dispatch(
-    service: Arc<BackendService>,
-    header: Header,
-    body: Bytes,
-) -> Result<Bytes, Status> {
+async fn dispatch(service: &BackendService, header: Header, body: Bytes) -> Result<Bytes, Status> {
     let method = Method::from_byte(header.method).ok_or_else(|| {
         Status::unimplemented(format!("method: unknown method byte {}", header.method))
     })?;
@@ -203,20 +192,23 @@ fn request<M>(message: M, deadline: Option<Duration>) -> tonic::Request<M> {
 }
 
 /// Writes the reply of `request`: the response message, or the status code and message.
-async fn reply(writer: &Mutex<OwnedWriteHalf>, request: Header, answer: Result<Bytes, Status>) {
+async fn reply(
+    stream: &mut UnixStream,
+    request: Header,
+    answer: Result<Bytes, Status>,
+) -> io::Result<()> {
     let (code, body) = match answer {
-        Ok(body) => (Code::Ok, body),
+        Ok(body) if u32::try_from(body.len()).is_ok() => (Code::Ok, body),
+        Ok(body) => {
+            let message = format!("reply of {} bytes does not fit a frame", body.len());
+            (Code::Internal, Bytes::from(message))
+        }
         Err(status) => (status.code(), Bytes::from(status.message().to_string())),
     };
-    let Ok(len) = u32::try_from(body.len()) else {
-        let too_big =
-            Status::internal(format!("reply of {} bytes does not fit a frame", body.len()));
-        return Box::pin(reply(writer, request, Err(too_big))).await;
-    };
+    let len = u32::try_from(body.len()).unwrap_or(0);
     let header =
         Header { call: request.call, method: request.method, code: code as u8, timeout_us: 0, len };
     let head = header.encode();
     let mut frame = bytes::Buf::chain(&head[..HEADER_BYTES], &body[..]);
-    // The client may be gone; its other calls then fail on their own.
-    let _ = writer.lock().await.write_all_buf(&mut frame).await;
+    stream.write_all_buf(&mut frame).await
 }

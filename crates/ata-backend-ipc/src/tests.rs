@@ -245,3 +245,52 @@ fn ipc_targets() {
     let e = IpcBackend::connect_lazy("ipc://", GrpcBackendOptions::default()).unwrap_err();
     assert!(e.to_string().contains("ipc:///path/to.sock"), "{e}");
 }
+
+/// A backend whose `predict` panics.
+struct Panicking(MockBackend);
+
+#[async_trait::async_trait]
+impl Backend for Panicking {
+    async fn info(&self) -> Result<ata_backend_core::BackendInfo, BackendError> {
+        self.0.info().await
+    }
+
+    async fn predict(
+        &self,
+        _request: PredictRequest<'_>,
+    ) -> Result<ata_backend_core::ActionChunk, BackendError> {
+        panic!("the model fell over")
+    }
+
+    async fn attention(
+        &self,
+        request: AttentionRequest<'_>,
+    ) -> Result<Vec<ata_backend_core::CameraAttention>, BackendError> {
+        self.0.attention(request).await
+    }
+}
+
+#[tokio::test]
+async fn a_panicking_backend_answers_internal_and_keeps_serving() {
+    let (dir, path) = socket("panic");
+    let listener = ata_backend_grpc::net::bind_unix(&path).unwrap();
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let backend = Arc::new(Panicking(MockBackend::default()));
+    let server =
+        tokio::spawn(serve_backend_ipc(listener, backend, DecodeLimits::default(), async {
+            let _ = rx.await;
+        }));
+    let remote = client(&path, GrpcBackendOptions { retries: 0, ..GrpcBackendOptions::default() });
+    let obs = observation(4);
+    let ctx = CallContext::default();
+    let err =
+        remote.predict(PredictRequest { observation: &obs, context: &ctx }).await.unwrap_err();
+    assert!(
+        matches!(err, BackendError::Internal(_)) && err.to_string().contains("panicked"),
+        "{err}"
+    );
+    assert_eq!(remote.info().await.unwrap(), MockBackend::default().info().await.unwrap());
+    tx.send(()).unwrap();
+    server.await.unwrap().unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+}
