@@ -22,6 +22,9 @@
 //!
 //! Environment: `ATA_BENCH_SAMPLES` (default 3000 per latency series), `ATA_BENCH_SECONDS`
 //! (throughput window, default 5), `ATA_BENCH_THREADS` (tokio workers, default 2),
+//! `ATA_BENCH_BLOCK` (latency paths take turns in blocks of this many calls, default 100: each
+//! path is timed in steady state, as a controller calls one middleware, and every path sees
+//! the same drift; 1 interleaves single calls, so each call follows other paths' work),
 //! `ATA_BENCH_ONLY` (`components`, `latency` or `throughput`), `ATA_BENCH_VIEW=1` (live view
 //! on: each step keeps its snapshot).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -41,6 +44,11 @@ use pb::policy_backend_client::PolicyBackendClient;
 use tonic::transport::{Channel, Endpoint};
 
 const W: u32 = 224;
+
+// The allocator `ata serve` runs with (crates/ata/src/main.rs): frame-sized buffers are
+// recycled instead of page-faulted back from the kernel on every call.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
@@ -166,7 +174,7 @@ impl Series {
 /// `ata mock-backend` build theirs); the client is a current-thread runtime. The policy server
 /// listens on TCP and on a Unix-domain socket; the client always reaches the middleware over
 /// TCP.
-fn latency(samples: usize, threads: usize) {
+fn latency(samples: usize, threads: usize, block: usize) {
     let backend_rt = ata_server::server_runtime(Some(threads)).unwrap();
     let middleware_rt = ata_server::server_runtime(Some(threads)).unwrap();
     // The policy server, on loopback TCP and on a Unix-domain socket.
@@ -299,24 +307,39 @@ fn latency(samples: usize, threads: usize) {
             Duration::from_micros(r.guidance.as_ref().unwrap().timings.unwrap().predict_us)
         };
         let mut s: [Vec<Duration>; 13] = Default::default();
-        for i in 0..samples as u64 {
-            timed!(s[0], direct.info(pb::InfoRequest {}).await.unwrap());
-            timed!(s[1], direct.predict(predict(i)).await.unwrap());
-            let r = timed!(s[2], proxy_client.act(act(i)).await.unwrap().into_inner());
-            s[5].push(inner(&r));
-            assert!(r.guidance.unwrap().strategies.is_empty());
-            timed!(s[3], embedded_client.act(act(i)).await.unwrap());
-            timed!(s[4], direct_uds.predict(predict(i)).await.unwrap());
-            let r = timed!(s[6], proxy_uds_client.act(act(i)).await.unwrap().into_inner());
-            s[7].push(inner(&r));
-            let ctx = context(i);
-            let request = PredictRequest { observation: &domain_obs, context: &ctx };
-            timed!(s[8], via_client.predict(request).await.unwrap());
-            timed!(s[9], forwarded.predict(predict(i)).await.unwrap());
-            let r = timed!(s[10], proxy_ipc_client.act(act(i)).await.unwrap().into_inner());
-            s[11].push(inner(&r));
-            let request = PredictRequest { observation: &domain_obs, context: &ctx };
-            timed!(s[12], direct_ipc.predict(request).await.unwrap());
+        // Paths take turns in blocks of `block` calls (1: strictly interleaved).
+        let rounds = samples.div_ceil(block);
+        for round in 0..rounds {
+            for path in 0..10 {
+                for j in 0..block {
+                    let i = (round * block + j) as u64;
+                    let ctx = context(i);
+                    let request = PredictRequest { observation: &domain_obs, context: &ctx };
+                    match path {
+                        0 => drop(timed!(s[0], direct.info(pb::InfoRequest {}).await.unwrap())),
+                        1 => drop(timed!(s[1], direct.predict(predict(i)).await.unwrap())),
+                        2 => {
+                            let r = timed!(s[2], proxy_client.act(act(i)).await.unwrap());
+                            let r = r.into_inner();
+                            s[5].push(inner(&r));
+                            assert!(r.guidance.unwrap().strategies.is_empty());
+                        }
+                        3 => drop(timed!(s[3], embedded_client.act(act(i)).await.unwrap())),
+                        4 => drop(timed!(s[4], direct_uds.predict(predict(i)).await.unwrap())),
+                        5 => {
+                            let r = timed!(s[6], proxy_uds_client.act(act(i)).await.unwrap());
+                            s[7].push(inner(r.get_ref()));
+                        }
+                        6 => drop(timed!(s[8], via_client.predict(request).await.unwrap())),
+                        7 => drop(timed!(s[9], forwarded.predict(predict(i)).await.unwrap())),
+                        8 => {
+                            let r = timed!(s[10], proxy_ipc_client.act(act(i)).await.unwrap());
+                            s[11].push(inner(r.get_ref()));
+                        }
+                        _ => drop(timed!(s[12], direct_ipc.predict(request).await.unwrap())),
+                    }
+                }
+            }
         }
         s.map(Series)
     });
@@ -530,7 +553,7 @@ fn main() {
         components();
     }
     if only.is_empty() || only == "latency" {
-        latency(samples, threads);
+        latency(samples, threads, env_or("ATA_BENCH_BLOCK", 100usize).max(1));
     }
     rt.block_on(async {
         if only.is_empty() || only == "throughput" {
