@@ -120,6 +120,25 @@ def test_attention_check_scores_the_shipped_models() -> None:
     assert bad.returncode != 0 and "--layer: must be in 0..2, got 3" in bad.stderr
 
 
+def test_every_query_scores_the_probe_like_the_probe() -> None:
+    pytest.importorskip("mujoco")
+    weights = REPO / "clients" / "sim" / "models" / "vla_attn.safetensors"
+    probe = _attention_check(weights)
+    survey = _attention_check(weights, "--every-query")
+    assert probe.returncode == 0 and survey.returncode == 0, probe.stderr + survey.stderr
+    peak = next(line for line in probe.stdout.splitlines() if line.startswith("| clean |")).split("|")[3].strip()
+    rows = {c[1].strip(): (c[2].strip(), c[3].strip())
+            for c in (line.split("|") for line in survey.stdout.splitlines() if line.startswith("| layer")
+                      or line.startswith("| readout"))}
+    # The recomputed map of the readout at layer 2 is the probe's own: same share of the 6 seeds.
+    assert rows["layer 2 readout, head mean"] == (peak, "6"), (peak, rows)
+    for layer in range(3):
+        for query in ("state token", "instruction tokens, mean", *(f"readout, head {h}" for h in range(4))):
+            share, n = rows[f"layer {layer} {query}"]
+            assert n == "6" and 0.0 <= float(share) <= 100.0
+    assert "readout, product of layers" in rows
+
+
 def test_split_by_attention_counts_each_part() -> None:
     from ata_sim.attention_check import split_by_attention
 

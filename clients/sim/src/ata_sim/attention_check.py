@@ -16,6 +16,13 @@ With ``--run`` (an evaluation's output folder; its ``episodes.jsonl`` for the sa
 also splits that run's seeds by whether the attention peak is on the target and prints, per
 part, the baseline's success and each of ``--arms``': does guidance help where the policy's
 own attention is right, and what happens where it is wrong.
+
+    python -m ata_sim.attention_check --weights W --suites clutter --seeds tune --every-query
+
+With ``--every-query`` it scores, instead of the probe alone, the map of every query token the
+model has (the readout per head and head-mean, the state token, the instruction tokens), at
+every layer, and layer aggregates of the readout's: which token and layer would find the target
+best ("which token attends", chosen on tuning seeds).
 """
 
 from __future__ import annotations
@@ -31,7 +38,7 @@ import torch
 from .evaluate import seed_list
 from .policy import load_policy, preprocess_image, state_vector, tokenize
 
-__all__ = ["check_suite", "main", "split_by_attention"]
+__all__ = ["check_suite", "every_query", "main", "split_by_attention"]
 
 
 def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict[str, float]:
@@ -71,6 +78,74 @@ def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict
             n += 1
     return {"episodes": n, "peak_on_target": on_target / max(n, 1), "mass_near_target": near_mass / max(n, 1),
             "uniform_mass": 9.0 / (g * g), "per_seed": per_seed}
+
+
+def _peak_on_target(
+    att: np.ndarray, g: int, centres: np.ndarray, uv: np.ndarray, names: list[str], target: str
+) -> bool:
+    r, c = np.unravel_index(int(att.reshape(g, g).argmax()), (g, g))
+    peak = np.array([centres[c], centres[r]])
+    return names[int(np.nanargmin(np.linalg.norm(uv - peak, axis=1)))] == target
+
+
+def every_query(weights: Path, suite: str, seeds: list[int]) -> list[tuple[str, float, int]]:
+    """For every (layer, query token) map, and the readout's per head and across layers: the share
+    of ``seeds`` whose first-frame attention peak lies on the target, best first, with its count of
+    episodes (instruction tokens past the shortest instruction exist on fewer seeds)."""
+    from .env import TabletopEnv
+    from .spec import load_suite
+
+    model, _ = load_policy(weights)
+    cfg = model.cfg
+    g, patch, ni, nt = cfg.grid, cfg.image_size / cfg.grid, cfg.image_tokens, cfg.text_tokens
+    centres = (np.arange(g) + 0.5) * patch - 0.5
+    full: list[torch.Tensor] = []
+
+    def keep_weights(module: torch.nn.Module, args: tuple[torch.Tensor, torch.Tensor], _out: object) -> None:
+        x, bias = args  # the layer's full attention, recomputed from its own q and k
+        b, s, _ = x.shape
+        qkv = module.qkv(x).reshape(b, s, 3, module.heads, module.head_dim).permute(2, 0, 3, 1, 4)
+        logits = (qkv[0] @ qkv[1].transpose(-1, -2)) / np.sqrt(module.head_dim) + bias
+        full.append(logits.softmax(dim=-1)[0])
+
+    hooks = [block.attn.register_forward_hook(keep_weights) for block in model.blocks]
+    hits: dict[str, list[bool]] = {}
+    try:
+        with TabletopEnv(load_suite(suite), image_size=cfg.image_size) as env:
+            for seed in seeds:
+                obs = env.reset(seed)
+                x = torch.from_numpy(preprocess_image(obs.image, cfg))[None]
+                ids = torch.from_numpy(tokenize(obs.instruction, cfg.instruction_tokens))[None]
+                st = torch.from_numpy(state_vector(obs.eef_pos, obs.gripper))[None]
+                full.clear()
+                with torch.no_grad():
+                    model.forward_raw(x, ids, st)
+                names = [o.name for o in env.scene.objects]
+                uv = obs.camera.project(np.stack([env.object_pos(name) for name in names]))
+                words = ids.reshape(nt, cfg.byte_group).sum(dim=-1) > 0
+                text = [ni + i for i in range(nt) if words[i]]
+                state_row, readout = ni + nt, ni + nt + 1
+                maps: dict[str, np.ndarray] = {}
+                for layer, w in enumerate(full):
+                    w = w.numpy()
+                    maps[f"layer {layer} readout, head mean"] = w[:, readout, :ni].mean(0)
+                    for h in range(w.shape[0]):
+                        maps[f"layer {layer} readout, head {h}"] = w[h, readout, :ni]
+                    maps[f"layer {layer} state token"] = w[:, state_row, :ni].mean(0)
+                    maps[f"layer {layer} instruction tokens, mean"] = w[:, text, :ni].mean((0, 1))
+                    for j, t in enumerate(text):
+                        maps[f"layer {layer} instruction token {j}"] = w[:, t, :ni].mean(0)
+                readouts = [w.numpy()[:, readout, :ni].mean(0) for w in full]
+                maps["readout, mean of layers"] = np.mean(readouts, axis=0)
+                maps["readout, product of layers"] = np.prod(np.stack(readouts) + 1e-6, axis=0)
+                for name, att in maps.items():
+                    hits.setdefault(name, []).append(
+                        _peak_on_target(att, g, centres, uv, names, env.scene.target.name))
+    finally:
+        for hook in hooks:
+            hook.remove()
+    rows = [(name, float(np.mean(v)), len(v)) for name, v in hits.items()]
+    return sorted(rows, key=lambda r: -r[1])
 
 
 def split_by_attention(
@@ -117,6 +192,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--run", type=Path, default=None,
                     help="an evaluation's --out folder: split its outcomes by attention (its seeds are used)")
     ap.add_argument("--arms", default="ata", help="with --run: the arms compared with baseline")
+    ap.add_argument("--every-query", action="store_true",
+                    help="score every layer's map of every query token, not only the probe's")
     args = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     torch.set_num_threads(1)
@@ -124,6 +201,14 @@ def main(argv: list[str] | None = None) -> None:
         seeds = seed_list(args.seeds, args.episodes)
     except ValueError as e:
         ap.error(str(e))
+    if args.every_query:
+        for suite in [s.strip() for s in args.suites.split(",") if s.strip()]:
+            print(f"\n{suite}, first frame of {len(seeds)} {args.seeds} seeds of {args.weights}:")
+            print("| attention map | peak on the target % | episodes |")
+            print("|---|---|---|")
+            for name, share, n in every_query(args.weights, suite, seeds):
+                print(f"| {name} | {100 * share:.1f} | {n} |")
+        return
     print(f"attention of {args.weights} at layer {args.layer}, first frame of {len(seeds)} {args.seeds} seeds",
           file=sys.stderr)
     print("| Suite | episodes | attention peak on the target % | mass within 1 patch of the target | uniform |")
