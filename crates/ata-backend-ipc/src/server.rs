@@ -102,42 +102,52 @@ async fn serve_connection(
         return;
     }
     loop {
-        let header = tokio::select! {
+        // A call half-received when the server stops is not accepted: it is dropped with its
+        // connection; one fully read is answered.
+        let call = tokio::select! {
             biased;
             _ = stopped.wait_for(|s| *s) => break,
-            h = wire::read_header(&mut stream) => h,
+            call = read_call(&mut stream) => call,
         };
-        let header = match header {
-            Ok(Some(h)) => h,
+        let (header, body) = match call {
+            Ok(Some(call)) => call,
             Ok(None) => break,
             Err(e) => {
                 tracing::debug!(error = %e, "ipc: connection ended");
                 break;
             }
         };
-        let answer = if header.len as usize > DEFAULT_MAX_MESSAGE_BYTES {
-            if wire::skip_body(&mut stream, header.len).await.is_err() {
-                break;
+        let answer = match body {
+            Ok(body) => {
+                // A panic in the backend becomes INTERNAL for this call, not a lost connection.
+                let call = AssertUnwindSafe(dispatch(&service, header, body)).catch_unwind();
+                call.await.unwrap_or_else(|_| {
+                    Err(Status::internal("the backend panicked while serving the call"))
+                })
             }
-            Err(Status::resource_exhausted(format!(
-                "request: {} bytes, over the server's {DEFAULT_MAX_MESSAGE_BYTES}-byte message \
-                 limit",
-                header.len
-            )))
-        } else {
-            let Ok(body) = wire::read_body(&mut stream, header.len).await else {
-                break;
-            };
-            // A panic in the backend becomes INTERNAL for this call, not a dropped connection.
-            AssertUnwindSafe(dispatch(&service, header, body)).catch_unwind().await.unwrap_or_else(
-                |_| Err(Status::internal("the backend panicked while serving the call")),
-            )
+            Err(refused) => Err(refused),
         };
         if reply(&mut stream, header, answer).await.is_err() {
             break;
         }
     }
     drop(alive);
+}
+
+/// The next call's header and body (or why its body is refused); `None` at a clean end.
+async fn read_call(stream: &mut UnixStream) -> io::Result<Option<(Header, Result<Bytes, Status>)>> {
+    let Some(header) = wire::read_header(stream).await? else {
+        return Ok(None);
+    };
+    if header.len as usize > DEFAULT_MAX_MESSAGE_BYTES {
+        wire::skip_body(stream, header.len).await?;
+        let refused = Status::resource_exhausted(format!(
+            "request: {} bytes, over the server's {DEFAULT_MAX_MESSAGE_BYTES}-byte message limit",
+            header.len
+        ));
+        return Ok(Some((header, Err(refused))));
+    }
+    Ok(Some((header, Ok(wire::read_body(stream, header.len).await?))))
 }
 
 /// Runs one call on the gRPC adapter, so validation and error mapping are the gRPC server's.

@@ -294,3 +294,67 @@ async fn a_panicking_backend_answers_internal_and_keeps_serving() {
     server.await.unwrap().unwrap();
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// xorshift64*: reproducible bytes without a dependency.
+fn noise(state: &mut u64) -> u64 {
+    *state ^= *state >> 12;
+    *state ^= *state << 25;
+    *state ^= *state >> 27;
+    state.wrapping_mul(0x2545_F491_4F6C_DD1D)
+}
+
+#[tokio::test]
+async fn random_frames_get_answers_and_random_streams_only_cost_their_connection() {
+    let (dir, path) = socket("noise");
+    let (stop, server) = serve(&path, Arc::new(MockBackend::default()));
+    let mut rng = 0x9E37_79B9_7F4A_7C15u64;
+    // Well-formed headers, random everything else: every call gets a reply with its id.
+    let mut raw = tokio::net::UnixStream::connect(&path).await.unwrap();
+    raw.write_all(&MAGIC).await.unwrap();
+    let mut hello = [0u8; 8];
+    raw.read_exact(&mut hello).await.unwrap();
+    for call in 0..300u32 {
+        let r = noise(&mut rng);
+        let len = (r >> 8) as u32 % 2048;
+        let body: Vec<u8> = (0..len).map(|_| noise(&mut rng) as u8).collect();
+        let method = (r % 5) as u8;
+        let h = Header { call, method, code: (r >> 40) as u8, timeout_us: (r >> 32) as u32, len };
+        raw.write_all(&h.encode()).await.unwrap();
+        raw.write_all(&body).await.unwrap();
+        let reply = crate::wire::read_header(&mut raw).await.unwrap().unwrap();
+        assert_eq!((reply.call, reply.method), (call, method));
+        crate::wire::read_body(&mut raw, reply.len).await.unwrap();
+    }
+    // Pure noise after the handshake: the server may close, but must not fall over.
+    for _ in 0..20 {
+        let mut junk = tokio::net::UnixStream::connect(&path).await.unwrap();
+        junk.write_all(&MAGIC).await.unwrap();
+        junk.read_exact(&mut hello).await.unwrap();
+        let bytes: Vec<u8> = (0..4096).map(|_| noise(&mut rng) as u8).collect();
+        let _ = junk.write_all(&bytes).await;
+    }
+    let remote = client(&path, GrpcBackendOptions::default());
+    assert_eq!(remote.info().await.unwrap(), MockBackend::default().info().await.unwrap());
+    stop.send(()).unwrap();
+    server.await.unwrap().unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[tokio::test]
+async fn a_client_stalled_inside_a_frame_does_not_hold_up_shutdown() {
+    let (dir, path) = socket("stall");
+    let (stop, server) = serve(&path, Arc::new(MockBackend::default()));
+    let mut stalled = tokio::net::UnixStream::connect(&path).await.unwrap();
+    stalled.write_all(&MAGIC).await.unwrap();
+    let mut hello = [0u8; 8];
+    stalled.read_exact(&mut hello).await.unwrap();
+    let h = Header { call: 1, method: 2, code: 0, timeout_us: 0, len: 1 << 20 };
+    stalled.write_all(&h.encode()).await.unwrap();
+    stalled.write_all(&[0u8; 100]).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    stop.send(()).unwrap();
+    let done = tokio::time::timeout(Duration::from_secs(5), server).await;
+    assert!(done.is_ok(), "shutdown waited on a half-sent request");
+    drop(stalled);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
