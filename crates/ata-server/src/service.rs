@@ -131,7 +131,9 @@ impl AtaService for AtaServiceImpl {
 fn call_deadline(metadata: &tonic::metadata::MetadataMap) -> Option<(Instant, Duration)> {
     let value = metadata.get("grpc-timeout")?.to_str().ok()?;
     let timeout = ata_backend_grpc::deadline::parse_grpc_timeout(value)?;
-    let margin = (timeout / 50).clamp(Duration::from_millis(1), Duration::from_millis(10));
+    // Answered before tonic's own grpc-timeout fires (which would say CANCELLED), with room
+    // for a loaded machine's scheduling delay: 5 % of the deadline, 1 to 25 ms.
+    let margin = (timeout / 20).clamp(Duration::from_millis(1), Duration::from_millis(25));
     Some((Instant::now() + timeout.saturating_sub(margin.min(timeout / 2)), timeout))
 }
 
