@@ -34,7 +34,7 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/* \
     && groupadd --system --gid 10001 ata \
     && useradd --system --uid 10001 --gid ata --no-create-home --shell /usr/sbin/nologin ata \
-    && mkdir -p /etc/ata
+    && mkdir -p /etc/ata /run/ata && chown ata:ata /run/ata
 COPY --from=build /usr/local/bin/ata /usr/local/bin/ata
 COPY --from=ort /opt/onnxruntime/ /opt/onnxruntime/
 ENV ORT_DYLIB_PATH=/opt/onnxruntime/libonnxruntime.so.1.23.2 \

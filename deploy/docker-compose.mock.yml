@@ -8,6 +8,6 @@
 # (examples/run_episode.py) instead of the MuJoCo evaluation.
 services:
   policy:
-    command: ["python", "-m", "ata_client.mock_server", "--listen", "0.0.0.0:50052"]
+    command: ["python", "-m", "ata_client.mock_server"]
   controller:
     command: ["python", "/opt/ata/examples/run_episode.py", "--address", "ata:50051", "--steps", "12"]

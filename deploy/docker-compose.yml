@@ -3,6 +3,8 @@
 #   docker compose -f deploy/docker-compose.yml up --build --abort-on-container-exit
 #   docker compose -f deploy/docker-compose.yml -f deploy/docker-compose.mock.yml up --build
 #       (smoke test without a trained policy: mock policy + examples/run_episode.py)
+#   ... -f deploy/docker-compose.ipc.yml (added last): the middleware reaches the policy over
+#       ata's IPC protocol on a Unix socket in a shared volume instead of gRPC over the network
 #
 # The controller here is the benchmark's quick closed-loop evaluation; on a robot, drop it and
 # point the robot's controller at 127.0.0.1:50051 (ata.v1.AtaService). Everything the
@@ -20,8 +22,11 @@ services:
       args:
         BASE_IMAGE: python:3.11-slim-bookworm
         TORCH_INDEX_URL: ""
-    command: ["python", "-m", "ata_sim.serve", "--weights", "/opt/ata/clients/sim/models/vla.safetensors", "--listen", "0.0.0.0:50052"]
+    command: ["python", "-m", "ata_sim.serve", "--weights", "/opt/ata/clients/sim/models/vla.safetensors"]
     environment:
+      # Where the policy server listens (every ata_client policy server reads it; the
+      # docker-compose.ipc.yml override moves it to a Unix socket).
+      ATA_POLICY_LISTEN: 0.0.0.0:50052
       HF_HUB_OFFLINE: "1"
       OMP_NUM_THREADS: "2"
     expose:

@@ -36,7 +36,7 @@ RUN apt-get update \
     && python3 -m venv /opt/venv \
     && groupadd --system --gid 10001 ata \
     && useradd --system --uid 10001 --gid ata --home-dir /home/ata --create-home --shell /usr/sbin/nologin ata \
-    && mkdir -p /out && chown ata:ata /out
+    && mkdir -p /out /run/ata && chown ata:ata /out /run/ata
 RUN if [ -n "$TORCH_INDEX_URL" ]; then \
       pip install --extra-index-url "$TORCH_INDEX_URL" "$TORCH_SPEC"; \
     else \

@@ -134,9 +134,9 @@ def load_yaml(path: Path) -> Any:
 
 
 def merge_compose(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
-    """``docker compose -f base -f override``: mappings merge key by key, sequences that
-    replace (``command``, ``entrypoint``, ``healthcheck.test``) are replaced, ``environment``
-    entries are overridden one by one."""
+    """``docker compose -f base -f override``: mappings merge key by key (top-level ones such
+    as ``volumes`` too), sequences that replace (``command``, ``entrypoint``,
+    ``healthcheck.test``) are replaced, ``environment`` entries are overridden one by one."""
     out = copy.deepcopy(base)
     for name, service in override.get("services", {}).items():
         target = out.setdefault("services", {}).setdefault(name, {})
@@ -146,7 +146,11 @@ def merge_compose(base: dict[str, Any], override: dict[str, Any]) -> dict[str, A
             else:
                 target[key] = copy.deepcopy(value)
     for key, value in override.items():
-        if key != "services":
+        if key == "services":
+            continue
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = {**out[key], **copy.deepcopy(value)}  # e.g. top-level `volumes`
+        else:
             out[key] = copy.deepcopy(value)
     return out
 
@@ -277,6 +281,9 @@ class LocalStack:
         self.port_map = {p: free_port() for p in all_ports}
         self.out = workdir / "out"
         self.out.mkdir(parents=True, exist_ok=True)
+        # The containers' shared /run/ata volume (docker-compose.ipc.yml's socket).
+        self.run_dir = workdir / "run"
+        self.run_dir.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.logs: dict[str, Path] = {}
 
@@ -293,7 +300,10 @@ class LocalStack:
             return f"127.0.0.1:{self.port_map[port]}"
 
         text = re.sub(rf"\b({services}|0\.0\.0\.0|127\.0\.0\.1|localhost):(\d+)\b", address, text)
-        for prefix, local in (("/opt/ata", REPO), ("/opt/onnxruntime", ort_dir()), ("/out", self.out)):
+        if text.startswith("ipc://"):  # a socket in a shared volume: a local path too
+            return "ipc://" + self.translate(text[len("ipc://") :])
+        mounts = (("/opt/ata", REPO), ("/opt/onnxruntime", ort_dir()), ("/out", self.out), ("/run/ata", self.run_dir))
+        for prefix, local in mounts:
             if text == prefix or text.startswith(prefix + "/"):
                 return f"{local}{text[len(prefix):]}"
         return text

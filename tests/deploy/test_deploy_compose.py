@@ -22,6 +22,7 @@ from deploy_support import DEPLOY, LocalStack, load_yaml, merge_compose, parse_d
 SCHEMA = DEPLOY / "schema" / "compose_spec.json"
 COMPOSE = DEPLOY / "docker-compose.yml"
 MOCK = DEPLOY / "docker-compose.mock.yml"
+IPC = DEPLOY / "docker-compose.ipc.yml"
 
 
 def validator() -> jsonschema.Draft201909Validator:
@@ -34,18 +35,36 @@ def errors(doc: Any) -> list[str]:
     return [f"{'/'.join(map(str, e.absolute_path))}: {e.message}" for e in validator().iter_errors(doc)]
 
 
-def project(mock: bool = False) -> dict[str, Any]:
-    base = load_yaml(COMPOSE)
-    return merge_compose(base, load_yaml(MOCK)) if mock else base
+def project(mock: bool = False, ipc: bool = False) -> dict[str, Any]:
+    """``docker compose -f docker-compose.yml [-f ...mock.yml] [-f ...ipc.yml]``."""
+    doc = load_yaml(COMPOSE)
+    for override, wanted in ((MOCK, mock), (IPC, ipc)):
+        if wanted:
+            doc = merge_compose(doc, load_yaml(override))
+    return doc
 
 
-@pytest.mark.parametrize("path", [COMPOSE, MOCK], ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [COMPOSE, MOCK, IPC], ids=lambda p: p.name)
 def test_compose_files_validate_against_the_compose_schema(path: Path) -> None:
     assert errors(load_yaml(path)) == []
 
 
-def test_the_merged_smoke_test_project_validates_too() -> None:
-    assert errors(project(mock=True)) == []
+@pytest.mark.parametrize(("mock", "ipc"), [(True, False), (False, True), (True, True)], ids=["mock", "ipc", "mock+ipc"])
+def test_the_merged_projects_validate_too(mock: bool, ipc: bool) -> None:
+    assert errors(project(mock=mock, ipc=ipc)) == []
+
+
+def test_the_ipc_override_shares_one_socket_volume() -> None:
+    p = project(mock=True, ipc=True)
+    policy, ata = p["services"]["policy"], p["services"]["ata"]
+    socket = policy["environment"]["ATA_POLICY_LISTEN"]
+    assert socket.startswith("ipc:///run/ata/") and ata["environment"]["ATA_BACKEND"] == socket
+    assert policy["volumes"] == ata["volumes"] == ["policy-socket:/run/ata"]
+    assert set(p["volumes"]) == {"eval-out", "policy-socket"}, "the base project's volumes are kept"
+    assert policy["healthcheck"]["test"][-1] == socket and policy["healthcheck"]["interval"] == "5s"
+    assert p["services"]["controller"]["command"][1].endswith("run_episode.py"), "the mock override still applies"
+    for dockerfile in ("ata.Dockerfile", "policy.Dockerfile"):
+        assert "/run/ata" in (DEPLOY / dockerfile).read_text(), f"{dockerfile}: ships /run/ata for the volume"
 
 
 def test_the_schema_rejects_what_compose_would() -> None:
@@ -88,9 +107,11 @@ def _summary(text: str) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
-def test_smoke_project_runs_on_loopback(tmp_path: Path) -> None:
-    """docker-compose.yml + docker-compose.mock.yml: mock policy, ata, run_episode.py."""
-    stack = LocalStack(project(mock=True), tmp_path)
+@pytest.mark.parametrize("ipc", [False, True], ids=["grpc", "ipc"])
+def test_smoke_project_runs_on_loopback(tmp_path: Path, ipc: bool) -> None:
+    """docker-compose.yml + docker-compose.mock.yml (+ docker-compose.ipc.yml): mock policy,
+    ata, run_episode.py."""
+    stack = LocalStack(project(mock=True, ipc=ipc), tmp_path)
     try:
         for name in start_order(stack.project):
             if name != "controller":

@@ -90,3 +90,32 @@ def test_parser_reads_exec_forms_only(tmp_path: Path) -> None:
     ok.write_text('FROM a AS b\nCMD ["x"]\nFROM c\nENV A=1 \\\n    B="two words"\nCMD ["y", "z"]\n')
     image: Image = parse_dockerfile(ok)
     assert image.cmd == ["y", "z"] and image.env == {"A": "1", "B": "two words"}
+
+
+def test_the_policy_health_check_speaks_grpc_and_ipc(tmp_path: Path) -> None:
+    """deploy/healthcheck.py: 0 for a serving policy over gRPC or ata IPC, 1 when nothing (or
+    something else) listens."""
+    import socket
+    import sys
+
+    from ata_client.backend import BackendServer
+    from ata_client.ipc import IpcServer
+    from ata_client.mock_server import MockPolicy
+
+    def probe(address: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, str(DEPLOY / "healthcheck.py"), address, "--timeout", "2"],
+                              capture_output=True, text=True, timeout=30)
+
+    sock = tmp_path / "policy.sock"
+    with IpcServer(MockPolicy(record=False), sock) as ipc, BackendServer(MockPolicy(record=False)) as grpc_server:
+        for address in (ipc.target, grpc_server.target):
+            r = probe(address)
+            assert r.returncode == 0 and "SERVING" in r.stderr, (address, r.stderr)
+    r = probe(f"ipc://{sock}")
+    assert r.returncode == 1 and "unhealthy" in r.stderr, r.stderr
+    other = tmp_path / "other.sock"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as listener:
+        listener.bind(str(other))
+        listener.listen(1)
+        r = probe(f"ipc://{other}")  # accepts, never answers: no answer within the timeout
+    assert r.returncode == 1 and "unhealthy" in r.stderr, r.stderr

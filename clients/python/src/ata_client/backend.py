@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import inspect
 import logging
+import os
 import signal
 import threading
 import time
@@ -52,12 +53,23 @@ from .errors import AtaError, InternalError, InvalidArgumentError, Unimplemented
 from .proto import POLICY_BACKEND_SERVICE, backend_pb2, backend_pb2_grpc
 from .types import BackendInfo, CallContext, Observation, actions_to_proto, observation_from_proto
 
-__all__ = ["BackendServer", "Policy", "PolicyServicer", "serve"]
+__all__ = ["LISTEN_HELP", "BackendServer", "Policy", "PolicyServicer", "default_listen", "serve"]
 
 log = logging.getLogger("ata_client.backend")
 
 _MiB = 1 << 20
 T = TypeVar("T")
+
+#: ``--listen`` help of the policy servers' command lines.
+LISTEN_HELP = (
+    "host:port (0: a free port), unix:///path (gRPC on a Unix socket) or ipc:///path (ata IPC); "
+    "default: $ATA_POLICY_LISTEN, else 127.0.0.1:50052"
+)
+
+
+def default_listen() -> str:
+    """The policy servers' default ``--listen``: ``$ATA_POLICY_LISTEN``, else ``127.0.0.1:50052``."""
+    return os.environ.get("ATA_POLICY_LISTEN") or "127.0.0.1:50052"
 
 
 @runtime_checkable

@@ -309,14 +309,16 @@ class MockPolicy:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .backend import LISTEN_HELP, default_listen
+
     parser = argparse.ArgumentParser(
         prog="python -m ata_client.mock_server",
         description="Serve the deterministic mock policy as ata.v1.PolicyBackend (mirrors `ata mock-backend`).",
     )
     parser.add_argument(
         "--listen",
-        default="127.0.0.1:50052",
-        help="host:port (0: a free port), unix:///path (gRPC on a Unix socket) or ipc:///path (ata IPC)",
+        default=default_listen(),
+        help=LISTEN_HELP,
     )
     parser.add_argument("--predict-latency-ms", type=float, default=0.0)
     parser.add_argument("--attention-latency-ms", type=float, default=0.0)

@@ -468,6 +468,8 @@ def load_adapter(
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .backend import LISTEN_HELP, default_listen
+
     parser = argparse.ArgumentParser(
         prog="python -m ata_client.torch_backend",
         description="Serve a local Hugging Face VLA as ata.v1.PolicyBackend with the FlashAttention-compatible probe.",
@@ -478,8 +480,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--listen",
-        default="127.0.0.1:50052",
-        help="host:port (0: a free port), unix:///path (gRPC on a Unix socket) or ipc:///path (ata IPC)",
+        default=default_listen(),
+        help=LISTEN_HELP,
     )
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtype", default="float32", choices=sorted(_DTYPES))

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 import torch
-from ata_client.backend import serve
+from ata_client.backend import LISTEN_HELP, default_listen, serve
 from ata_client.errors import InvalidArgumentError
 from ata_client.types import BackendInfo, CameraSpec, Observation, TokenLayout
 
@@ -87,7 +87,7 @@ class TorchSimPolicy:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights", type=Path, required=True, help=".safetensors from ata_sim.train")
-    ap.add_argument("--listen", default="127.0.0.1:50052", help="host:port (port 0: any free port)")
+    ap.add_argument("--listen", default=default_listen(), help=LISTEN_HELP)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO)

@@ -1,0 +1,27 @@
+# Override: the middleware reaches the policy server over ata's IPC protocol (the
+# ata.v1.PolicyBackend messages without HTTP/2, proto/ata/v1/IPC.md; the lowest-latency remote
+# backend) on a Unix socket in a volume both containers mount, instead of gRPC over the
+# network. Add it after the other files:
+#
+#   docker compose -f deploy/docker-compose.yml -f deploy/docker-compose.ipc.yml up --build
+#   docker compose -f deploy/docker-compose.yml -f deploy/docker-compose.mock.yml \
+#       -f deploy/docker-compose.ipc.yml up --build --abort-on-container-exit --exit-code-from controller
+#
+# Both images run as uid 10001 and ship /run/ata owned by it, so the policy creates the socket
+# there and the middleware may connect to it. The controller still reaches ata over gRPC.
+services:
+  policy:
+    environment:
+      ATA_POLICY_LISTEN: ipc:///run/ata/policy.sock
+    volumes:
+      - policy-socket:/run/ata
+    healthcheck:
+      test: ["CMD", "python", "/opt/ata/deploy/healthcheck.py", "ipc:///run/ata/policy.sock"]
+  ata:
+    environment:
+      ATA_BACKEND: ipc:///run/ata/policy.sock
+    volumes:
+      - policy-socket:/run/ata
+
+volumes:
+  policy-socket: {}
