@@ -143,5 +143,12 @@ mod tests {
             BackendSpec::Ipc("ipc:///run/p.sock".into())
         );
         assert!(BackendSpec::parse("ipc://").unwrap_err().to_string().contains("ipc:///"));
+        assert_eq!(
+            BackendSpec::parse("pool:ipc:///run/a.sock,grpc://b:1").unwrap(),
+            BackendSpec::Pool(vec![
+                BackendSpec::Ipc("ipc:///run/a.sock".into()),
+                BackendSpec::Grpc("http://b:1".into())
+            ])
+        );
     }
 }
