@@ -4,7 +4,8 @@
 //! episode goes through; every action chunk is the one the mock computes for the core's
 //! guided frame. Then the errors: with nothing at the socket path the middleware answers
 //! UNAVAILABLE naming the path; after the backend is killed, UNAVAILABLE too, and once it is
-//! restarted on the same path (over its stale socket file) the middleware serves again.
+//! restarted on the same path (over its stale socket file) the middleware serves again. A pool
+//! of two IPC backends keeps serving, every call answered, when one of them is killed.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::net::SocketAddr;
@@ -185,4 +186,29 @@ async fn missing_socket(transport: Transport, bare_scheme: &str) {
     let stderr = String::from_utf8_lossy(&out.stderr);
     let form = format!("{bare_scheme}///");
     assert!(stderr.contains("backend") && stderr.contains(&form), "{stderr}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pool_of_ipc_backends_fails_over_when_one_dies() {
+    let dir = tempfile::tempdir().unwrap();
+    let sockets = [dir.path().join("a.sock"), dir.path().join("b.sock")];
+    let mut backends: Vec<ListeningProcess> = sockets
+        .iter()
+        .map(|s| ListeningProcess::spawn("mock backend", MOCK_BIN, &Transport::Ipc.mock_args(s)))
+        .collect();
+    let pool =
+        format!("pool:{},{}", Transport::Ipc.uri(&sockets[0]), Transport::Ipc.uri(&sockets[1]));
+    let middleware = serve(&pool);
+    let mut client = client(&middleware).await;
+    wait_health(&connect(middleware.at.parse().unwrap()).await, "", ServingStatus::Serving).await;
+    for step in 0..12u64 {
+        if step == 6 {
+            backends[0].kill();
+        }
+        let sent = observation(step as u8);
+        let reply = act_stateless(&mut client, sent.clone(), step)
+            .await
+            .unwrap_or_else(|s| panic!("step {step}: {s}"));
+        assert_eq!(reply.actions.unwrap().values, expected_actions(&decode(&sent)), "step {step}");
+    }
 }
