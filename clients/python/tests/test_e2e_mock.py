@@ -106,29 +106,35 @@ def test_describe(client: AtaClient, py_mock: Any) -> None:
 OVERRIDES: dict[str, Any] = dict(attention_freq=3, layer=5, action_step=4, cameras=["agentview"])
 
 
+def run_checked_steps(policy: MockPolicy, ep: Any, steps: int) -> None:
+    """``steps`` unary steps of an episode opened with ``OVERRIDES``, each checked by :func:`check_step`."""
+    g = ep.guidance
+    n_att = 0
+    for t in range(steps):
+        images, state, cams = step_inputs(t)
+        res = ep.act(images, "pick up the red block", state, cams)
+        n_att += int(g.attention_at(t))
+        check_step(
+            policy,
+            t,
+            res,
+            images,
+            ep.id,
+            attention=g.attention_at(t),
+            action=g.action_at(t),
+            layer=5,
+            n_predict=t + 1,
+            n_attention=n_att,
+        )
+        assert res.episode_id == ep.id
+
+
 def test_unary_episode(client: AtaClient, py_mock: Any) -> None:
     policy = py_mock[0]
     with client.episode(**OVERRIDES) as ep:
         g = ep.guidance
         assert (g.attention_freq, g.layer, g.action_step, g.cameras) == ("3", 5, 4, ("agentview",))
-        n_att = 0
-        for t in range(8):
-            images, state, cams = step_inputs(t)
-            res = ep.act(images, "pick up the red block", state, cams)
-            n_att += int(g.attention_at(t))
-            check_step(
-                policy,
-                t,
-                res,
-                images,
-                ep.id,
-                attention=g.attention_at(t),
-                action=g.action_at(t),
-                layer=5,
-                n_predict=t + 1,
-                n_attention=n_att,
-            )
-            assert res.episode_id == ep.id
+        run_checked_steps(policy, ep, 8)
     s = ep.summary
     assert s is not None and s.episode_id == ep.id
     assert (s.steps, s.attention_steps, s.action_steps, s.guided_steps, s.errors, s.fail_open) == (8, 3, 1, 4, 0, 0)

@@ -13,7 +13,7 @@ import grpc
 import numpy as np
 import pytest
 import support
-from test_e2e_mock import OVERRIDES, check_step, step_inputs
+from test_e2e_mock import OVERRIDES, run_checked_steps, step_inputs
 
 from ata_client.client import AtaClient
 from ata_client.errors import InvalidArgumentError, UnavailableError
@@ -38,24 +38,8 @@ def test_a_guided_episode_through_ata_serve_over_ipc(
     with support.ata_serve(server.target, tmp_path / "logs") as addr, AtaClient(addr, timeout=20.0) as client:
         client.wait_until_ready(10.0)
         with client.episode(**OVERRIDES) as ep:
-            g = ep.guidance
-            n_att = 0
-            for t in range(6):
-                images, state, cams = step_inputs(t)
-                res = ep.act(images, "pick up the red block", state, cams)
-                n_att += int(g.attention_at(t))
-                check_step(
-                    policy,
-                    t,
-                    res,
-                    images,
-                    ep.id,
-                    attention=g.attention_at(t),
-                    action=g.action_at(t),
-                    layer=5,
-                    n_predict=t + 1,
-                    n_attention=n_att,
-                )
+            run_checked_steps(policy, ep, 6)
+            images, state, _ = step_inputs(5)  # the last step's inputs
             # the policy's own INVALID_ARGUMENT crosses the IPC hop with its field
             policy.fail_next("predict", InvalidArgumentError("observation.instruction: too long"))
             with pytest.raises(InvalidArgumentError) as bad:

@@ -84,8 +84,8 @@ impl std::fmt::Debug for BackendTls {
 }
 
 use crate::convert::{
-    actions_from_proto, attention_from_proto, context_to_proto, info_from_proto,
-    observation_to_proto,
+    attention_from_proto, attention_request_to_proto, info_from_proto, predict_request_to_proto,
+    predict_response_from_proto,
 };
 use crate::{DEFAULT_MAX_MESSAGE_BYTES, HTTP2_MAX_FRAME, HTTP2_WINDOW, status_to_error};
 
@@ -348,28 +348,17 @@ impl Backend for GrpcBackend {
     }
 
     async fn predict(&self, request: PredictRequest<'_>) -> Result<ActionChunk, BackendError> {
-        let message = pb::PredictRequest {
-            observation: Some(observation_to_proto(request.observation)),
-            context: Some(context_to_proto(request.context)),
-        };
+        let message = predict_request_to_proto(&request);
         let out =
             self.call("Predict", message, |mut c, r| async move { c.predict(r).await }).await?;
-        out.actions
-            .map(actions_from_proto)
-            .ok_or_else(|| BackendError::Internal("Predict answered without `actions`".into()))
+        predict_response_from_proto(out)
     }
 
     async fn attention(
         &self,
         request: AttentionRequest<'_>,
     ) -> Result<Vec<CameraAttention>, BackendError> {
-        let message = pb::AttentionRequest {
-            observation: Some(observation_to_proto(request.observation)),
-            layer: request.layer,
-            cameras: request.cameras.to_vec(),
-            per_head: request.per_head,
-            context: Some(context_to_proto(request.context)),
-        };
+        let message = attention_request_to_proto(&request);
         let out =
             self.call("Attention", message, |mut c, r| async move { c.attention(r).await }).await?;
         Ok(out.cameras.into_iter().map(attention_from_proto).collect())

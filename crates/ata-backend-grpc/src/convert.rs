@@ -434,6 +434,36 @@ pub fn context_to_proto(c: &CallContext) -> pb::CallContext {
     pb::CallContext { episode_id: c.episode_id.clone(), step: c.step }
 }
 
+/// Encodes a `Predict` call's request (what every remote transport sends).
+pub fn predict_request_to_proto(r: &ata_backend_core::PredictRequest<'_>) -> pb::PredictRequest {
+    pb::PredictRequest {
+        observation: Some(observation_to_proto(r.observation)),
+        context: Some(context_to_proto(r.context)),
+    }
+}
+
+/// Encodes an `Attention` call's request.
+pub fn attention_request_to_proto(
+    r: &ata_backend_core::AttentionRequest<'_>,
+) -> pb::AttentionRequest {
+    pb::AttentionRequest {
+        observation: Some(observation_to_proto(r.observation)),
+        layer: r.layer,
+        cameras: r.cameras.to_vec(),
+        per_head: r.per_head,
+        context: Some(context_to_proto(r.context)),
+    }
+}
+
+/// Decodes a `Predict` reply; one without `actions` is the backend's error.
+pub fn predict_response_from_proto(
+    r: pb::PredictResponse,
+) -> std::result::Result<ActionChunk, ata_backend_core::BackendError> {
+    r.actions.map(actions_from_proto).ok_or_else(|| {
+        ata_backend_core::BackendError::Internal("Predict answered without `actions`".into())
+    })
+}
+
 /// Decodes a call context.
 pub fn context_from_proto(c: Option<pb::CallContext>) -> CallContext {
     let c = c.unwrap_or_default();

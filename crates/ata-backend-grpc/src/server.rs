@@ -142,20 +142,12 @@ pub async fn serve_backend_unix(
 mod tests {
     use super::*;
     use crate::{GrpcBackend, GrpcBackendOptions};
-    use ata_backend_core::{CallContext, CameraInput, Observation, RgbImage};
+    use ata_backend_core::{CallContext, Observation};
     use ata_backend_mock::MockBackend;
 
     /// One 224×224 `agentview` frame of `fill`, instruction "go".
     fn observation(fill: u8) -> Observation {
-        Observation {
-            cameras: vec![CameraInput {
-                name: "agentview".into(),
-                image: RgbImage::new(224, 224, vec![fill; 224 * 224 * 3]).unwrap(),
-                camera: None,
-            }],
-            instruction: "go".into(),
-            ..Default::default()
-        }
+        ata_backend_mock::uniform_observation(fill, "go")
     }
 
     #[tokio::test]

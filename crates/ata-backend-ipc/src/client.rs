@@ -9,8 +9,8 @@ use ata_backend_core::{
     PredictRequest,
 };
 use ata_backend_grpc::convert::{
-    actions_from_proto, attention_from_proto, context_to_proto, info_from_proto,
-    observation_to_proto,
+    attention_from_proto, attention_request_to_proto, info_from_proto, predict_request_to_proto,
+    predict_response_from_proto,
 };
 use ata_backend_grpc::{GrpcBackendOptions, call_with_retries, status_to_error};
 use ata_proto::v1 as pb;
@@ -229,27 +229,15 @@ impl Backend for IpcBackend {
     }
 
     async fn predict(&self, request: PredictRequest<'_>) -> Result<ActionChunk, BackendError> {
-        let message = pb::PredictRequest {
-            observation: Some(observation_to_proto(request.observation)),
-            context: Some(context_to_proto(request.context)),
-        };
-        let out: pb::PredictResponse = self.call(Method::Predict, &message).await?;
-        out.actions
-            .map(actions_from_proto)
-            .ok_or_else(|| BackendError::Internal("Predict answered without `actions`".into()))
+        let message = predict_request_to_proto(&request);
+        predict_response_from_proto(self.call(Method::Predict, &message).await?)
     }
 
     async fn attention(
         &self,
         request: AttentionRequest<'_>,
     ) -> Result<Vec<CameraAttention>, BackendError> {
-        let message = pb::AttentionRequest {
-            observation: Some(observation_to_proto(request.observation)),
-            layer: request.layer,
-            cameras: request.cameras.to_vec(),
-            per_head: request.per_head,
-            context: Some(context_to_proto(request.context)),
-        };
+        let message = attention_request_to_proto(&request);
         let out: pb::AttentionResponse = self.call(Method::Attention, &message).await?;
         Ok(out.cameras.into_iter().map(attention_from_proto).collect())
     }

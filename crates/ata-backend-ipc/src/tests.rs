@@ -5,8 +5,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use ata_backend_core::{
-    AttentionRequest, Backend, BackendError, CallContext, CameraInput, Observation, PredictRequest,
-    RgbImage,
+    AttentionRequest, Backend, BackendError, CallContext, Observation, PredictRequest,
 };
 use ata_backend_grpc::{DecodeLimits, GrpcBackendOptions};
 use ata_backend_mock::{MockBackend, MockConfig};
@@ -17,15 +16,7 @@ use crate::{IpcBackend, serve_backend_ipc};
 
 /// One 224×224 `agentview` frame of `fill`, instruction "go".
 fn observation(fill: u8) -> Observation {
-    Observation {
-        cameras: vec![CameraInput {
-            name: "agentview".into(),
-            image: RgbImage::new(224, 224, vec![fill; 224 * 224 * 3]).unwrap(),
-            camera: None,
-        }],
-        instruction: "go".into(),
-        ..Default::default()
-    }
+    ata_backend_mock::uniform_observation(fill, "go")
 }
 
 fn socket(name: &str) -> (PathBuf, PathBuf) {
@@ -46,6 +37,16 @@ fn serve(
         let _ = rx.await;
     }));
     (tx, server)
+}
+
+/// A raw connection to the server at `path`, past the handshake (whose answer is checked).
+async fn handshaken(path: &Path) -> tokio::net::UnixStream {
+    let mut raw = tokio::net::UnixStream::connect(path).await.unwrap();
+    raw.write_all(&MAGIC).await.unwrap();
+    let mut hello = [0u8; 8];
+    raw.read_exact(&mut hello).await.unwrap();
+    assert_eq!(hello, MAGIC);
+    raw
 }
 
 fn client(path: &Path, options: GrpcBackendOptions) -> IpcBackend {
@@ -185,11 +186,7 @@ async fn peers_that_do_not_speak_the_protocol_get_clear_errors() {
     grpc_server.await.unwrap().unwrap();
 
     let (stop, server) = serve(&path, Arc::new(MockBackend::default()));
-    let mut raw = tokio::net::UnixStream::connect(&path).await.unwrap();
-    raw.write_all(&MAGIC).await.unwrap();
-    let mut hello = [0u8; 8];
-    raw.read_exact(&mut hello).await.unwrap();
-    assert_eq!(hello, MAGIC);
+    let mut raw = handshaken(&path).await;
     let mut ask = async |method: u8, body: &[u8]| {
         let h = Header { call: 9, method, code: 0, timeout_us: 0, len: body.len() as u32 };
         raw.write_all(&h.encode()).await.unwrap();
@@ -309,10 +306,7 @@ async fn random_frames_get_answers_and_random_streams_only_cost_their_connection
     let (stop, server) = serve(&path, Arc::new(MockBackend::default()));
     let mut rng = 0x9E37_79B9_7F4A_7C15u64;
     // Well-formed headers, random everything else: every call gets a reply with its id.
-    let mut raw = tokio::net::UnixStream::connect(&path).await.unwrap();
-    raw.write_all(&MAGIC).await.unwrap();
-    let mut hello = [0u8; 8];
-    raw.read_exact(&mut hello).await.unwrap();
+    let mut raw = handshaken(&path).await;
     for call in 0..300u32 {
         let r = noise(&mut rng);
         let len = (r >> 8) as u32 % 2048;
@@ -327,9 +321,7 @@ async fn random_frames_get_answers_and_random_streams_only_cost_their_connection
     }
     // Pure noise after the handshake: the server may close, but must not fall over.
     for _ in 0..20 {
-        let mut junk = tokio::net::UnixStream::connect(&path).await.unwrap();
-        junk.write_all(&MAGIC).await.unwrap();
-        junk.read_exact(&mut hello).await.unwrap();
+        let mut junk = handshaken(&path).await;
         let bytes: Vec<u8> = (0..4096).map(|_| noise(&mut rng) as u8).collect();
         let _ = junk.write_all(&bytes).await;
     }
@@ -344,10 +336,7 @@ async fn random_frames_get_answers_and_random_streams_only_cost_their_connection
 async fn a_client_stalled_inside_a_frame_does_not_hold_up_shutdown() {
     let (dir, path) = socket("stall");
     let (stop, server) = serve(&path, Arc::new(MockBackend::default()));
-    let mut stalled = tokio::net::UnixStream::connect(&path).await.unwrap();
-    stalled.write_all(&MAGIC).await.unwrap();
-    let mut hello = [0u8; 8];
-    stalled.read_exact(&mut hello).await.unwrap();
+    let mut stalled = handshaken(&path).await;
     let h = Header { call: 1, method: 2, code: 0, timeout_us: 0, len: 1 << 20 };
     stalled.write_all(&h.encode()).await.unwrap();
     stalled.write_all(&[0u8; 100]).await.unwrap();

@@ -305,6 +305,22 @@ pub fn hash_bytes(data: &[u8]) -> u64 {
     h ^ (h >> 29)
 }
 
+/// One 224×224 `agentview` frame of uniform `fill` with `instruction`: the observation the
+/// backend crates' tests send through their transports.
+pub fn uniform_observation(fill: u8, instruction: &str) -> Observation {
+    let image = ata_backend_core::RgbImage::new(224, 224, vec![fill; 224 * 224 * 3])
+        .expect("224 x 224 x 3 bytes is a valid frame");
+    Observation {
+        cameras: vec![ata_backend_core::CameraInput {
+            name: "agentview".into(),
+            image,
+            camera: None,
+        }],
+        instruction: instruction.into(),
+        ..Default::default()
+    }
+}
+
 /// The mock policy: `horizon × dim` values cycling through the features of every camera (in
 /// observation order), a hash of the instruction and the end-effector position and gripper.
 pub fn mock_actions(obs: &Observation, horizon: usize, dim: usize) -> Vec<f32> {
@@ -324,18 +340,10 @@ pub fn mock_actions(obs: &Observation, horizon: usize, dim: usize) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ata_backend_core::{CallContext, CameraInput, RgbImage};
+    use ata_backend_core::CallContext;
 
     fn obs(fill: u8) -> Observation {
-        Observation {
-            cameras: vec![CameraInput {
-                name: "agentview".into(),
-                image: RgbImage::new(224, 224, vec![fill; 224 * 224 * 3]).unwrap(),
-                camera: None,
-            }],
-            instruction: "pick".into(),
-            ..Default::default()
-        }
+        uniform_observation(fill, "pick")
     }
 
     #[tokio::test]

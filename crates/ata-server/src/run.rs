@@ -484,36 +484,29 @@ pub fn mock_backend(args: MockBackendArgs) -> anyhow::Result<()> {
             ..MockConfig::default()
         };
         #[cfg(unix)]
-        if let Some(path) = &args.unix {
-            let listener = ata_backend_grpc::net::bind_unix(path)
-                .with_context(|| format!("--unix {}", path.display()))?;
-            println!("listening on unix://{}", path.display());
-            use std::io::Write;
-            std::io::stdout().flush()?;
-            return ata_backend_grpc::serve_backend_unix(
-                listener,
-                Arc::new(MockBackend::new(config)),
-                DecodeLimits::default(),
-                shutdown_signal(),
-            )
-            .await
-            .context("mock backend server failed");
-        }
+        let on_socket = match (&args.unix, &args.ipc) {
+            (Some(path), _) => Some(("unix", path)),
+            (None, Some(path)) => Some(("ipc", path)),
+            (None, None) => None,
+        };
         #[cfg(unix)]
-        if let Some(path) = &args.ipc {
+        if let Some((scheme, path)) = on_socket {
             let listener = ata_backend_grpc::net::bind_unix(path)
-                .with_context(|| format!("--ipc {}", path.display()))?;
-            println!("listening on ipc://{}", path.display());
+                .with_context(|| format!("--{scheme} {}", path.display()))?;
+            println!("listening on {scheme}://{}", path.display());
             use std::io::Write;
             std::io::stdout().flush()?;
-            return ata_backend_ipc::serve_backend_ipc(
-                listener,
-                Arc::new(MockBackend::new(config)),
-                DecodeLimits::default(),
-                shutdown_signal(),
-            )
-            .await
-            .context("mock backend server failed");
+            let (mock, limits) = (Arc::new(MockBackend::new(config)), DecodeLimits::default());
+            let served = if scheme == "ipc" {
+                ata_backend_ipc::serve_backend_ipc(listener, mock, limits, shutdown_signal())
+                    .await
+                    .map_err(anyhow::Error::from)
+            } else {
+                ata_backend_grpc::serve_backend_unix(listener, mock, limits, shutdown_signal())
+                    .await
+                    .map_err(anyhow::Error::from)
+            };
+            return served.context("mock backend server failed");
         }
         #[cfg(not(unix))]
         if args.unix.is_some() || args.ipc.is_some() {

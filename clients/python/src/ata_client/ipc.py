@@ -64,19 +64,10 @@ class _Abort(Exception):
 
 
 class _Context:
-    """The part of ``grpc.ServicerContext`` that :class:`PolicyServicer` uses."""
-
-    def __init__(self, deadline: float | None) -> None:
-        self._deadline = deadline
+    """The part of ``grpc.ServicerContext`` that :class:`PolicyServicer` uses: ``abort``."""
 
     def abort(self, code: grpc.StatusCode, details: str) -> NoReturn:
         raise _Abort(code, details)
-
-    def time_remaining(self) -> float | None:
-        return None if self._deadline is None else max(0.0, self._deadline - time.monotonic())
-
-    def is_active(self) -> bool:
-        return self._deadline is None or time.monotonic() < self._deadline
 
 
 def _recv_exact(conn: socket.socket, n: int) -> bytes | None:
@@ -116,7 +107,6 @@ class IpcServer:
         self._max_workers = max_workers
         self._pool: futures.ThreadPoolExecutor | None = None
         self._listener: socket.socket | None = None
-        self._threads: list[threading.Thread] = []
         self._conns: set[socket.socket] = set()
         self._lock = threading.Lock()
         self._in_flight = 0
@@ -141,9 +131,7 @@ class IpcServer:
         self._listener = listener
         self._stopped.clear()
         self._pool = futures.ThreadPoolExecutor(max_workers=self._max_workers, thread_name_prefix="ata-ipc")
-        t = threading.Thread(target=self._accept, name="ata-ipc-accept", daemon=True)
-        t.start()
-        self._threads.append(t)
+        threading.Thread(target=self._accept, name="ata-ipc-accept", daemon=True).start()
         return self
 
     def _accept(self) -> None:
@@ -155,9 +143,7 @@ class IpcServer:
                 return  # the listener was closed by stop()
             with self._lock:
                 self._conns.add(conn)
-            t = threading.Thread(target=self._serve_connection, args=(conn,), name="ata-ipc-conn", daemon=True)
-            t.start()
-            self._threads.append(t)
+            threading.Thread(target=self._serve_connection, args=(conn,), name="ata-ipc-conn", daemon=True).start()
 
     def _serve_connection(self, conn: socket.socket) -> None:
         write_lock = threading.Lock()
@@ -239,7 +225,7 @@ class IpcServer:
         except Exception as e:  # protobuf's DecodeError
             return grpc.StatusCode.INVALID_ARGUMENT, f"request: malformed protobuf: {e}".encode()
         try:
-            response = getattr(self.servicer, name)(request, _Context(deadline))
+            response = getattr(self.servicer, name)(request, _Context())
         except _Abort as a:
             return a.code, a.details.encode()
         except Exception as e:

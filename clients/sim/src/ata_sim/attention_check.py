@@ -30,7 +30,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -41,45 +43,6 @@ from .policy import load_policy, preprocess_image, state_vector, tokenize
 __all__ = ["check_suite", "every_query", "main", "split_by_attention"]
 
 
-def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict[str, float]:
-    """Attention-peak-on-target share and mass near the target over ``seeds`` of ``suite``."""
-    from .env import TabletopEnv
-    from .spec import load_suite
-
-    model, _ = load_policy(weights)
-    cfg = model.cfg
-    if not 0 <= layer < cfg.layers:
-        raise ValueError(f"--layer: must be in 0..{cfg.layers - 1}, got {layer}")
-    g, patch = cfg.grid, cfg.image_size / cfg.grid
-    centres = (np.arange(g) + 0.5) * patch - 0.5
-    on_target, near_mass, n = 0, 0.0, 0
-    per_seed: dict[int, bool] = {}
-    with TabletopEnv(load_suite(suite), image_size=cfg.image_size) as env:
-        for seed in seeds:
-            obs = env.reset(seed)
-            x = torch.from_numpy(preprocess_image(obs.image, cfg))[None]
-            ids = torch.from_numpy(tokenize(obs.instruction, cfg.instruction_tokens))[None]
-            st = torch.from_numpy(state_vector(obs.eef_pos, obs.gripper))[None]
-            with torch.no_grad():
-                _, rows = model.forward_raw(x, ids, st)
-            att = rows[0, layer].mean(dim=0)[: g * g].numpy().reshape(g, g)
-            att = att / att.sum()
-            names = [o.name for o in env.scene.objects]
-            uv = obs.camera.project(np.stack([env.object_pos(name) for name in names]))
-            r, c = np.unravel_index(int(att.argmax()), att.shape)
-            peak = np.array([centres[c], centres[r]])
-            nearest = names[int(np.nanargmin(np.linalg.norm(uv - peak, axis=1)))]
-            on_target += int(nearest == env.scene.target.name)
-            per_seed[int(seed)] = nearest == env.scene.target.name
-            tu, tv = uv[names.index(env.scene.target.name)]
-            rr, cc = np.meshgrid(centres, centres, indexing="ij")
-            near = (np.abs(rr - tv) <= 1.5 * patch) & (np.abs(cc - tu) <= 1.5 * patch)
-            near_mass += float(att[near].sum())
-            n += 1
-    return {"episodes": n, "peak_on_target": on_target / max(n, 1), "mass_near_target": near_mass / max(n, 1),
-            "uniform_mass": 9.0 / (g * g), "per_seed": per_seed}
-
-
 def _peak_on_target(
     att: np.ndarray, g: int, centres: np.ndarray, uv: np.ndarray, names: list[str], target: str
 ) -> bool:
@@ -88,13 +51,57 @@ def _peak_on_target(
     return names[int(np.nanargmin(np.linalg.norm(uv - peak, axis=1)))] == target
 
 
+def _first_frames(
+    cfg: Any, suite: str, seeds: list[int]
+) -> Iterator[tuple[int, tuple[torch.Tensor, ...], list[str], np.ndarray, str]]:
+    """Per seed of ``suite``: the policy's inputs for the episode's first frame (image,
+    instruction, state), the scene's object names, their projected pixel positions and the
+    target's name."""
+    from .env import TabletopEnv
+    from .spec import load_suite
+
+    with TabletopEnv(load_suite(suite), image_size=cfg.image_size) as env:
+        for seed in seeds:
+            obs = env.reset(seed)
+            x = torch.from_numpy(preprocess_image(obs.image, cfg))[None]
+            ids = torch.from_numpy(tokenize(obs.instruction, cfg.instruction_tokens))[None]
+            st = torch.from_numpy(state_vector(obs.eef_pos, obs.gripper))[None]
+            names = [o.name for o in env.scene.objects]
+            uv = obs.camera.project(np.stack([env.object_pos(name) for name in names]))
+            yield seed, (x, ids, st), names, uv, env.scene.target.name
+
+
+def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict[str, float]:
+    """Attention-peak-on-target share and mass near the target over ``seeds`` of ``suite``."""
+    model, _ = load_policy(weights)
+    cfg = model.cfg
+    if not 0 <= layer < cfg.layers:
+        raise ValueError(f"--layer: must be in 0..{cfg.layers - 1}, got {layer}")
+    g, patch = cfg.grid, cfg.image_size / cfg.grid
+    centres = (np.arange(g) + 0.5) * patch - 0.5
+    on_target, near_mass, n = 0, 0.0, 0
+    per_seed: dict[int, bool] = {}
+    for seed, inputs, names, uv, target in _first_frames(cfg, suite, seeds):
+        with torch.no_grad():
+            _, rows = model.forward_raw(*inputs)
+        att = rows[0, layer].mean(dim=0)[: g * g].numpy().reshape(g, g)
+        att = att / att.sum()
+        hit = _peak_on_target(att, g, centres, uv, names, target)
+        on_target += int(hit)
+        per_seed[int(seed)] = hit
+        tu, tv = uv[names.index(target)]
+        rr, cc = np.meshgrid(centres, centres, indexing="ij")
+        near = (np.abs(rr - tv) <= 1.5 * patch) & (np.abs(cc - tu) <= 1.5 * patch)
+        near_mass += float(att[near].sum())
+        n += 1
+    return {"episodes": n, "peak_on_target": on_target / max(n, 1), "mass_near_target": near_mass / max(n, 1),
+            "uniform_mass": 9.0 / (g * g), "per_seed": per_seed}
+
+
 def every_query(weights: Path, suite: str, seeds: list[int]) -> list[tuple[str, float, int]]:
     """For every (layer, query token) map, and the readout's per head and across layers: the share
     of ``seeds`` whose first-frame attention peak lies on the target, best first, with its count of
     episodes (instruction tokens past the shortest instruction exist on fewer seeds)."""
-    from .env import TabletopEnv
-    from .spec import load_suite
-
     model, _ = load_policy(weights)
     cfg = model.cfg
     g, patch, ni, nt = cfg.grid, cfg.image_size / cfg.grid, cfg.image_tokens, cfg.text_tokens
@@ -111,36 +118,28 @@ def every_query(weights: Path, suite: str, seeds: list[int]) -> list[tuple[str, 
     hooks = [block.attn.register_forward_hook(keep_weights) for block in model.blocks]
     hits: dict[str, list[bool]] = {}
     try:
-        with TabletopEnv(load_suite(suite), image_size=cfg.image_size) as env:
-            for seed in seeds:
-                obs = env.reset(seed)
-                x = torch.from_numpy(preprocess_image(obs.image, cfg))[None]
-                ids = torch.from_numpy(tokenize(obs.instruction, cfg.instruction_tokens))[None]
-                st = torch.from_numpy(state_vector(obs.eef_pos, obs.gripper))[None]
-                full.clear()
-                with torch.no_grad():
-                    model.forward_raw(x, ids, st)
-                names = [o.name for o in env.scene.objects]
-                uv = obs.camera.project(np.stack([env.object_pos(name) for name in names]))
-                words = ids.reshape(nt, cfg.byte_group).sum(dim=-1) > 0
-                text = [ni + i for i in range(nt) if words[i]]
-                state_row, readout = ni + nt, ni + nt + 1
-                maps: dict[str, np.ndarray] = {}
-                for layer, w in enumerate(full):
-                    w = w.numpy()
-                    maps[f"layer {layer} readout, head mean"] = w[:, readout, :ni].mean(0)
-                    for h in range(w.shape[0]):
-                        maps[f"layer {layer} readout, head {h}"] = w[h, readout, :ni]
-                    maps[f"layer {layer} state token"] = w[:, state_row, :ni].mean(0)
-                    maps[f"layer {layer} instruction tokens, mean"] = w[:, text, :ni].mean((0, 1))
-                    for j, t in enumerate(text):
-                        maps[f"layer {layer} instruction token {j}"] = w[:, t, :ni].mean(0)
-                readouts = [w.numpy()[:, readout, :ni].mean(0) for w in full]
-                maps["readout, mean of layers"] = np.mean(readouts, axis=0)
-                maps["readout, product of layers"] = np.prod(np.stack(readouts) + 1e-6, axis=0)
-                for name, att in maps.items():
-                    hits.setdefault(name, []).append(
-                        _peak_on_target(att, g, centres, uv, names, env.scene.target.name))
+        for _, inputs, names, uv, target in _first_frames(cfg, suite, seeds):
+            full.clear()
+            with torch.no_grad():
+                model.forward_raw(*inputs)
+            words = inputs[1].reshape(nt, cfg.byte_group).sum(dim=-1) > 0
+            text = [ni + i for i in range(nt) if words[i]]
+            state_row, readout = ni + nt, ni + nt + 1
+            maps: dict[str, np.ndarray] = {}
+            for layer, w in enumerate(full):
+                w = w.numpy()
+                maps[f"layer {layer} readout, head mean"] = w[:, readout, :ni].mean(0)
+                for h in range(w.shape[0]):
+                    maps[f"layer {layer} readout, head {h}"] = w[h, readout, :ni]
+                maps[f"layer {layer} state token"] = w[:, state_row, :ni].mean(0)
+                maps[f"layer {layer} instruction tokens, mean"] = w[:, text, :ni].mean((0, 1))
+                for j, t in enumerate(text):
+                    maps[f"layer {layer} instruction token {j}"] = w[:, t, :ni].mean(0)
+            readouts = [w.numpy()[:, readout, :ni].mean(0) for w in full]
+            maps["readout, mean of layers"] = np.mean(readouts, axis=0)
+            maps["readout, product of layers"] = np.prod(np.stack(readouts) + 1e-6, axis=0)
+            for name, att in maps.items():
+                hits.setdefault(name, []).append(_peak_on_target(att, g, centres, uv, names, target))
     finally:
         for hook in hooks:
             hook.remove()
