@@ -206,7 +206,23 @@ def test_selfmask_arm_is_attn_at_contrast_one_and_sharper_above() -> None:
     assert np.abs(peaked[y, x].astype(int) - obs.image[y, x].astype(int)).max() <= 8  # the peak patch is kept
     arm = evaluate.make_arm("selfpeak", 2, "1", -1, 0.1)
     assert arm.peak and arm.selfmask_freq == "1"
-    assert evaluate.parse_attention_map("raw") is None and evaluate.parse_attention_map("peak:1.5") == 1.5
-    with pytest.raises(ValueError, match="attention-map"):
-        evaluate.parse_attention_map("peak:0")
+    assert evaluate.parse_attention_map("raw") is None and evaluate.parse_attention_map("peak:1.5") == (1, 1.5)
+    assert evaluate.parse_attention_map("peaks:3") == (3, 1.0) and evaluate.parse_attention_map("peaks:2:0.5") == (2, 0.5)
+    for bad in ("peak:0", "peaks:0", "peaks:17", "peaks:x", "peaks:2:0", "gauss"):
+        with pytest.raises(ValueError, match="attention-map"):
+            evaluate.parse_attention_map(bad)
     evaluate._W.clear()
+
+
+def test_peaks_map_matches_the_servers_rule() -> None:
+    from ata_sim import evaluate
+
+    # The grid of ata-guidance's attention_map test: (1,1), its neighbour (1,2), (3,4), (4,0).
+    psi = np.zeros((5, 5))
+    psi[1, 1], psi[1, 2], psi[3, 4], psi[4, 0] = 0.9, 0.8, 0.7, 0.6
+    assert evaluate.peak_cells(psi, 3) == [(1, 1), (3, 4), (4, 0)]
+    two = evaluate.peak_map(psi, 1.0, 2)
+    assert two[1, 1] == 1.0 and two[3, 4] == 1.0 and two[4, 0] < 0.01
+    assert np.isclose(two[2, 2], np.exp(-1.0))  # the nearer peak wins
+    assert evaluate.peak_cells(np.ones((3, 3)), 16) == [(0, 0), (0, 2), (2, 0), (2, 2)]
+    np.testing.assert_array_equal(evaluate.peak_map(psi), evaluate.peak_map(psi, 1.0, 1))

@@ -146,3 +146,5 @@ def test_split_by_attention_counts_each_part() -> None:
                 ("baseline", 3): False, ("ata", 3): False, ("baseline", 4): True}  # seed 4 has no ata episode
     rows = split_by_attention(outcomes, {1: True, 2: False, 3: False, 4: True}, ["ata"])
     assert rows == [("ata", True, 1, 100.0, 100.0), ("ata", False, 2, 0.0, 50.0)]
+    by_rank = split_by_attention(outcomes, {1: "2", 2: "none of 3", 3: "1", 4: "2"}, ["ata"])
+    assert by_rank == [("ata", "1", 1, 0.0, 0.0), ("ata", "2", 1, 100.0, 100.0), ("ata", "none of 3", 1, 0.0, 100.0)]

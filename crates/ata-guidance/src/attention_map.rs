@@ -8,61 +8,84 @@ pub enum AttentionMap {
     /// The probe's grid itself: the paper's mask, `sigmoid(z-score)` of the attention.
     #[default]
     Raw,
-    /// A Gaussian of `sigma` patches centred on the grid's peak cell (the first maximum in
-    /// row-major order): keeps the one region the policy attends to most and greys the rest,
-    /// where a diffuse raw map keeps much of the frame.
-    Peak {
+    /// Gaussians of `sigma` patches on the grid's `count` highest peaks (the highest cell,
+    /// then the highest cell not next to a chosen one, and so on; ties go to the first in
+    /// row-major order), combined by their maximum: keeps the few regions the policy attends
+    /// to most and greys the rest, where a diffuse raw map keeps much of the frame.
+    Peaks {
+        /// Peaks kept, 1..=[`AttentionMap::MAX_PEAKS`].
+        count: usize,
         /// Standard deviation in patches, finite and > 0.
         sigma: f64,
     },
 }
 
 impl AttentionMap {
-    /// Default width of [`AttentionMap::Peak`], in patches.
+    /// Default width of [`AttentionMap::Peaks`], in patches.
     pub const DEFAULT_PEAK_SIGMA: f64 = 1.0;
+    /// Most peaks [`AttentionMap::Peaks`] may keep.
+    pub const MAX_PEAKS: usize = 16;
+    const FORMS: &str = "`raw`, `peak`, `peak:SIGMA`, `peaks:K` or `peaks:K:SIGMA`";
 
-    /// `raw`, `peak` (σ = 1 patch) or `peak:SIGMA`.
+    /// `raw`; `peak` (one peak, σ = 1 patch) or `peak:SIGMA`; `peaks:K` (K peaks, σ = 1) or
+    /// `peaks:K:SIGMA`.
     pub fn parse(text: &str) -> Result<Self, GuidanceError> {
         let bad = |why: String| GuidanceError::new("attention_map", why);
-        match text.trim() {
-            "raw" | "" => Ok(Self::Raw),
-            "peak" => Ok(Self::Peak { sigma: Self::DEFAULT_PEAK_SIGMA }),
+        let text = text.trim();
+        let (count, sigma) = match text {
+            "raw" | "" => return Ok(Self::Raw),
+            "peak" => ("1", None),
             other => {
-                let sigma = other
-                    .strip_prefix("peak:")
-                    .ok_or_else(|| {
-                        bad(format!("must be `raw`, `peak` or `peak:SIGMA`, got {other:?}"))
-                    })?
-                    .parse::<f64>()
-                    .map_err(|e| bad(format!("peak width in {other:?}: {e}")))?;
-                if !(sigma.is_finite() && sigma > 0.0) {
-                    return Err(bad(format!(
-                        "peak width must be finite and > 0 patches, got {sigma}"
-                    )));
+                if let Some(sigma) = other.strip_prefix("peak:") {
+                    ("1", Some(sigma))
+                } else if let Some(rest) = other.strip_prefix("peaks:") {
+                    match rest.split_once(':') {
+                        Some((count, sigma)) => (count, Some(sigma)),
+                        None => (rest, None),
+                    }
+                } else {
+                    return Err(bad(format!("must be {}, got {other:?}", Self::FORMS)));
                 }
-                Ok(Self::Peak { sigma })
             }
+        };
+        let count = count
+            .parse::<usize>()
+            .map_err(|e| bad(format!("peak count in {text:?}: {e}")))
+            .and_then(|k| {
+                if (1..=Self::MAX_PEAKS).contains(&k) {
+                    Ok(k)
+                } else {
+                    Err(bad(format!("peak count must be 1..={}, got {k}", Self::MAX_PEAKS)))
+                }
+            })?;
+        let sigma = match sigma {
+            None => Self::DEFAULT_PEAK_SIGMA,
+            Some(s) => s.parse::<f64>().map_err(|e| bad(format!("peak width in {text:?}: {e}")))?,
+        };
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(bad(format!("peak width must be finite and > 0 patches, got {sigma}")));
         }
+        Ok(Self::Peaks { count, sigma })
     }
 
-    /// The map the mask is built from: `grid` itself, or the Gaussian on its peak.
+    /// The map the mask is built from: `grid` itself, or the Gaussians on its peaks.
     pub fn apply(&self, grid: AttentionGrid) -> AttentionGrid {
-        let Self::Peak { sigma } = *self else {
+        let Self::Peaks { count, sigma } = *self else {
             return grid;
         };
         let (rows, cols) = (grid.rows(), grid.cols());
-        let mut peak = 0;
-        for (i, &v) in grid.values().iter().enumerate() {
-            if v > grid.values()[peak] {
-                peak = i;
-            }
-        }
-        let (r0, c0) = ((peak / cols) as f64, (peak % cols) as f64);
+        let peaks = peak_cells(grid.values(), cols, count);
         let scale = -0.5 / (sigma * sigma);
         let values = (0..rows * cols)
             .map(|i| {
-                let (dr, dc) = ((i / cols) as f64 - r0, (i % cols) as f64 - c0);
-                (scale * (dr * dr + dc * dc)).exp()
+                let (r, c) = ((i / cols) as f64, (i % cols) as f64);
+                peaks
+                    .iter()
+                    .map(|&(r0, c0)| {
+                        let (dr, dc) = (r - r0 as f64, c - c0 as f64);
+                        (scale * (dr * dr + dc * dc)).exp()
+                    })
+                    .fold(0.0, f64::max)
             })
             .collect();
         // Unreachable for a valid grid and sigma (finite values, same size); the raw map is
@@ -71,12 +94,37 @@ impl AttentionMap {
     }
 }
 
+/// Up to `count` (row, col) cells of `values` (row-major, `cols` wide), highest first, none
+/// of them next to (8-neighbourhood) an earlier one.
+fn peak_cells(values: &[f64], cols: usize, count: usize) -> Vec<(usize, usize)> {
+    let mut peaks: Vec<(usize, usize)> = Vec::with_capacity(count);
+    while peaks.len() < count {
+        let free = |i: &usize| {
+            let (r, c) = (i / cols, i % cols);
+            peaks.iter().all(|&(pr, pc)| r.abs_diff(pr) > 1 || c.abs_diff(pc) > 1)
+        };
+        let best = (0..values.len()).filter(free).fold(None, |best: Option<usize>, i| match best {
+            Some(b) if values[b] >= values[i] => Some(b),
+            _ => Some(i),
+        });
+        let Some(i) = best else { break };
+        peaks.push((i / cols, i % cols));
+    }
+    peaks
+}
+
 impl fmt::Display for AttentionMap {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
+        match *self {
             Self::Raw => f.write_str("raw"),
-            Self::Peak { sigma } if *sigma == Self::DEFAULT_PEAK_SIGMA => f.write_str("peak"),
-            Self::Peak { sigma } => write!(f, "peak:{sigma}"),
+            Self::Peaks { count: 1, sigma } if sigma == Self::DEFAULT_PEAK_SIGMA => {
+                f.write_str("peak")
+            }
+            Self::Peaks { count: 1, sigma } => write!(f, "peak:{sigma}"),
+            Self::Peaks { count, sigma } if sigma == Self::DEFAULT_PEAK_SIGMA => {
+                write!(f, "peaks:{count}")
+            }
+            Self::Peaks { count, sigma } => write!(f, "peaks:{count}:{sigma}"),
         }
     }
 }
@@ -85,22 +133,42 @@ impl fmt::Display for AttentionMap {
 mod tests {
     use super::*;
 
+    fn peaks(count: usize, sigma: f64) -> AttentionMap {
+        AttentionMap::Peaks { count, sigma }
+    }
+
     #[test]
     fn parses_and_prints_round_trip() {
         assert_eq!(AttentionMap::parse("raw").unwrap(), AttentionMap::Raw);
-        assert_eq!(AttentionMap::parse("peak").unwrap(), AttentionMap::Peak { sigma: 1.0 });
-        assert_eq!(AttentionMap::parse(" peak:1.5 ").unwrap(), AttentionMap::Peak { sigma: 1.5 });
-        for m in [
-            AttentionMap::Raw,
-            AttentionMap::Peak { sigma: 1.0 },
-            AttentionMap::Peak { sigma: 2.5 },
-        ] {
+        assert_eq!(AttentionMap::parse("peak").unwrap(), peaks(1, 1.0));
+        assert_eq!(AttentionMap::parse(" peak:1.5 ").unwrap(), peaks(1, 1.5));
+        assert_eq!(AttentionMap::parse("peaks:3").unwrap(), peaks(3, 1.0));
+        assert_eq!(AttentionMap::parse("peaks:2:0.75").unwrap(), peaks(2, 0.75));
+        for m in [AttentionMap::Raw, peaks(1, 1.0), peaks(1, 2.5), peaks(3, 1.0), peaks(4, 0.5)] {
             assert_eq!(AttentionMap::parse(&m.to_string()).unwrap(), m);
         }
-        for bad in ["gauss", "peak:", "peak:0", "peak:-1", "peak:nan", "peak:inf"] {
+        assert_eq!(peaks(1, 1.0).to_string(), "peak");
+        assert_eq!(peaks(3, 1.0).to_string(), "peaks:3");
+        for bad in [
+            "gauss",
+            "peak:",
+            "peak:0",
+            "peak:-1",
+            "peak:nan",
+            "peak:inf",
+            "peaks:",
+            "peaks:0",
+            "peaks:17",
+            "peaks:x",
+            "peaks:2:",
+            "peaks:2:0",
+            "peaks:-1:1",
+        ] {
             let e = AttentionMap::parse(bad).unwrap_err().to_string();
             assert!(e.contains("attention_map"), "{bad}: {e}");
         }
+        let e = AttentionMap::parse("peaks:17").unwrap_err().to_string();
+        assert!(e.contains("1..=16"), "{e}");
     }
 
     #[test]
@@ -109,11 +177,36 @@ mod tests {
         values[6] = 0.5; // row 1, col 2 of a 3x4 grid
         values[9] = 0.5; // a later tie loses
         let grid = AttentionGrid::new(3, 4, values).unwrap();
-        let map = AttentionMap::Peak { sigma: 2.0 }.apply(grid.clone());
+        let map = peaks(1, 2.0).apply(grid.clone());
         assert_eq!((map.rows(), map.cols()), (3, 4));
         assert_eq!(map.values()[6], 1.0);
         let want = (-0.5f64 * (1.0 + 4.0) / 4.0).exp(); // row 0, col 0: dr 1, dc 2
         assert!((map.values()[0] - want).abs() < 1e-12);
         assert_eq!(AttentionMap::Raw.apply(grid.clone()), grid);
+    }
+
+    #[test]
+    fn peaks_skip_the_neighbours_of_chosen_ones_and_combine_by_maximum() {
+        // 5x5: the highest cell (1,1), its neighbour (1,2) next, then (3,4), then (4,0).
+        let mut values = vec![0.0; 25];
+        values[6] = 0.9;
+        values[7] = 0.8;
+        values[19] = 0.7;
+        values[20] = 0.6;
+        let grid = AttentionGrid::new(5, 5, values.clone()).unwrap();
+        assert_eq!(peak_cells(&values, 5, 3), vec![(1, 1), (3, 4), (4, 0)]);
+        let map = peaks(2, 1.0).apply(grid.clone());
+        assert_eq!(map.values()[6], 1.0);
+        assert_eq!(map.values()[19], 1.0);
+        assert!(map.values()[20] < 0.01, "the third peak is not kept: {}", map.values()[20]);
+        // (2,2) is 1 row and 1 col from (1,1), 1 row and 2 cols from (3,4): the nearer wins.
+        assert!((map.values()[12] - (-1.0f64).exp()).abs() < 1e-12);
+        // A flat grid has as many peaks as fit; asking for more keeps what there is.
+        let flat = vec![1.0; 9];
+        assert_eq!(peak_cells(&flat, 3, 16), vec![(0, 0), (0, 2), (2, 0), (2, 2)]);
+        assert_eq!(
+            peaks(1, 1.0).apply(grid.clone()),
+            AttentionMap::parse("peak").unwrap().apply(grid)
+        );
     }
 }

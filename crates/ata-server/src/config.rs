@@ -49,8 +49,9 @@ pub struct GuidanceSection {
     pub background: [u8; 3],
     /// Ask backends for per-head attention (averaged by the middleware).
     pub per_head: bool,
-    /// The map the attention mask is built from: `raw` (the paper's) or `peak[:SIGMA]` (a
-    /// Gaussian of SIGMA patches, default 1, on the attention's peak).
+    /// The map the attention mask is built from: `raw` (the paper's), `peak[:SIGMA]` (a
+    /// Gaussian of SIGMA patches, default 1, on the attention's peak) or `peaks:K[:SIGMA]`
+    /// (Gaussians on its K highest peaks).
     #[serde(with = "crate::guidance::attention_map_text")]
     pub attention_map: AttentionMap,
     /// Blur ablation: `never`, `first`, `random:P:SEED`.
@@ -293,7 +294,7 @@ pub struct ServeArgs {
     /// Attention probe time budget, milliseconds.
     #[arg(long, env = "ATA_PROBE_BUDGET_MS")]
     pub probe_budget_ms: Option<u32>,
-    /// The map the attention mask is built from: `raw` or `peak[:SIGMA]`.
+    /// The map the attention mask is built from: `raw`, `peak[:SIGMA]` or `peaks:K[:SIGMA]`.
     #[arg(long, env = "ATA_ATTENTION_MAP")]
     pub attention_map: Option<String>,
     /// Most open episodes.
@@ -595,13 +596,13 @@ mod tests {
     #[test]
     fn attention_map_from_file_and_flag() {
         let c = Config::from_toml("[guidance]\nattention_map = \"peak:2\"\n").unwrap();
-        assert_eq!(c.guidance.attention_map, AttentionMap::Peak { sigma: 2.0 });
+        assert_eq!(c.guidance.attention_map, AttentionMap::Peaks { count: 1, sigma: 2.0 });
         assert_eq!(Config::from_toml(&c.to_toml().unwrap()).unwrap(), c);
         let bad = Config::from_toml("[guidance]\nattention_map = \"gauss\"\n").unwrap_err();
         assert!(format!("{bad:#}").contains("attention_map"), "{bad:#}");
         let args = ServeArgs { attention_map: Some("peak".into()), ..Default::default() };
         let c = Config::load(&args).unwrap();
-        assert_eq!(c.fixed().attention_map, AttentionMap::Peak { sigma: 1.0 });
+        assert_eq!(c.fixed().attention_map, AttentionMap::Peaks { count: 1, sigma: 1.0 });
         let args = ServeArgs { attention_map: Some("peak:-1".into()), ..Default::default() };
         let e = Config::load(&args).unwrap_err().to_string();
         assert!(e.starts_with("--attention-map:") && e.contains("> 0"), "{e}");

@@ -102,7 +102,7 @@ pub struct Fixed {
     pub attention_map: AttentionMap,
 }
 
-/// `guidance.attention_map` as its text form (`raw`, `peak`, `peak:1.5`).
+/// `guidance.attention_map` as its text form (`raw`, `peak`, `peak:1.5`, `peaks:3`).
 pub(crate) mod attention_map_text {
     use ata_guidance::AttentionMap;
     use serde::{Deserialize, Deserializer, Serializer};

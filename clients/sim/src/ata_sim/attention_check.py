@@ -15,7 +15,9 @@ that mass for a uniform map. Prints a Markdown table; nothing is written.
 With ``--run`` (an evaluation's output folder; its ``episodes.jsonl`` for the same model) it
 also splits that run's seeds by whether the attention peak is on the target and prints, per
 part, the baseline's success and each of ``--arms``': does guidance help where the policy's
-own attention is right, and what happens where it is wrong.
+own attention is right, and what happens where it is wrong. ``--by-peak-rank`` splits instead
+by which of the map's three highest peaks (as ``ata serve --attention-map peaks:3`` picks them)
+lies on the target.
 
     python -m ata_sim.attention_check --weights W --suites clutter --seeds tune --every-query
 
@@ -37,18 +39,32 @@ from typing import Any
 import numpy as np
 import torch
 
-from .evaluate import seed_list
+from .evaluate import peak_cells, seed_list
 from .policy import load_policy, preprocess_image, state_vector, tokenize
 
 __all__ = ["check_suite", "every_query", "main", "split_by_attention"]
+
+
+def _nearest(r: int, c: int, centres: np.ndarray, uv: np.ndarray, names: list[str]) -> str:
+    return names[int(np.nanargmin(np.linalg.norm(uv - np.array([centres[c], centres[r]]), axis=1)))]
 
 
 def _peak_on_target(
     att: np.ndarray, g: int, centres: np.ndarray, uv: np.ndarray, names: list[str], target: str
 ) -> bool:
     r, c = np.unravel_index(int(att.reshape(g, g).argmax()), (g, g))
-    peak = np.array([centres[c], centres[r]])
-    return names[int(np.nanargmin(np.linalg.norm(uv - peak, axis=1)))] == target
+    return _nearest(int(r), int(c), centres, uv, names) == target
+
+
+def _target_peak_rank(
+    att: np.ndarray, centres: np.ndarray, uv: np.ndarray, names: list[str], target: str, k: int = 3
+) -> str:
+    """Which of the map's ``k`` highest peaks (as ``ata serve --attention-map peaks:K`` picks them)
+    is the first whose nearest object is the target: ``"1"``..``"k"``, or ``"none of k"``."""
+    for i, (r, c) in enumerate(peak_cells(att, k)):
+        if _nearest(r, c, centres, uv, names) == target:
+            return str(i + 1)
+    return f"none of {k}"
 
 
 def _first_frames(
@@ -81,6 +97,7 @@ def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict
     centres = (np.arange(g) + 0.5) * patch - 0.5
     on_target, near_mass, n = 0, 0.0, 0
     per_seed: dict[int, bool] = {}
+    peak_rank: dict[int, str] = {}
     for seed, inputs, names, uv, target in _first_frames(cfg, suite, seeds):
         with torch.no_grad():
             _, rows = model.forward_raw(*inputs)
@@ -89,13 +106,15 @@ def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict
         hit = _peak_on_target(att, g, centres, uv, names, target)
         on_target += int(hit)
         per_seed[int(seed)] = hit
+        peak_rank[int(seed)] = _target_peak_rank(att, centres, uv, names, target)
         tu, tv = uv[names.index(target)]
         rr, cc = np.meshgrid(centres, centres, indexing="ij")
         near = (np.abs(rr - tv) <= 1.5 * patch) & (np.abs(cc - tu) <= 1.5 * patch)
         near_mass += float(att[near].sum())
         n += 1
     return {"episodes": n, "peak_on_target": on_target / max(n, 1), "mass_near_target": near_mass / max(n, 1),
-            "uniform_mass": 9.0 / (g * g), "per_seed": per_seed}
+            "uniform_mass": 9.0 / (g * g), "per_seed": per_seed,
+            "peak_rank": peak_rank}
 
 
 def every_query(weights: Path, suite: str, seeds: list[int]) -> list[tuple[str, float, int]]:
@@ -148,15 +167,17 @@ def every_query(weights: Path, suite: str, seeds: list[int]) -> list[tuple[str, 
 
 
 def split_by_attention(
-    outcomes: dict[tuple[str, int], bool], on_target: dict[int, bool], arms: list[str]
-) -> list[tuple[str, bool, int, float, float]]:
-    """``(arm, peak on target?, seeds, baseline %, arm %)`` over the seeds both runs have.
+    outcomes: dict[tuple[str, int], bool], on_target: dict[int, Any], arms: list[str]
+) -> list[tuple[str, Any, int, float, float]]:
+    """``(arm, part, seeds, baseline %, arm %)`` over the seeds both runs have.
 
-    ``outcomes``: ``(arm, seed) -> success`` of one suite; ``on_target``: seed -> peak on target.
+    ``outcomes``: ``(arm, seed) -> success`` of one suite; ``on_target``: seed -> its part (peak on
+    target: ``True`` first, then ``False``; or a label, such as the target's peak rank, in sorted order).
     """
+    parts = sorted(set(on_target.values()), key=lambda v: (0, not v) if isinstance(v, bool) else (1, str(v)))
     rows = []
     for arm in arms:
-        for flag in (True, False):
+        for flag in parts:
             seeds = [s for s, ok in on_target.items()
                      if ok == flag and ("baseline", s) in outcomes and (arm, s) in outcomes]
             if not seeds:
@@ -191,6 +212,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--run", type=Path, default=None,
                     help="an evaluation's --out folder: split its outcomes by attention (its seeds are used)")
     ap.add_argument("--arms", default="ata", help="with --run: the arms compared with baseline")
+    ap.add_argument("--by-peak-rank", action="store_true",
+                    help="with --run: split by which of the 3 highest attention peaks is on the target")
     ap.add_argument("--every-query", action="store_true",
                     help="score every layer's map of every query token, not only the probe's")
     args = ap.parse_args(argv)
@@ -223,12 +246,15 @@ def main(argv: list[str] | None = None) -> None:
         print(f"| {suite} | {r['episodes']} | {100 * r['peak_on_target']:.1f} | {r['mass_near_target']:.2f} | "
               f"{r['uniform_mass']:.2f} |")
         arms = [a.strip() for a in args.arms.split(",") if a.strip()]
-        splits += [(suite, *row) for row in split_by_attention(outcomes, r["per_seed"], arms)]
+        parts = r["peak_rank"] if args.by_peak_rank else r["per_seed"]
+        splits += [(suite, *row) for row in split_by_attention(outcomes, parts, arms)]
     if args.run:
-        print("\n| Suite | arm | attention peak on the target | seeds | baseline % | arm % | difference |")
+        part = "the target at attention peak" if args.by_peak_rank else "attention peak on the target"
+        print(f"\n| Suite | arm | {part} | seeds | baseline % | arm % | difference |")
         print("|---|---|---|---|---|---|---|")
         for suite, arm, flag, n, base, got in splits:
-            print(f"| {suite} | {arm} | {'yes' if flag else 'no'} | {n} | {base:.1f} | {got:.1f} | {got - base:+.1f} |")
+            label = flag if args.by_peak_rank else ("yes" if flag else "no")
+            print(f"| {suite} | {arm} | {label} | {n} | {base:.1f} | {got:.1f} | {got - base:+.1f} |")
 
 
 if __name__ == "__main__":

@@ -200,28 +200,54 @@ def oracle_guided(env: Any, obs: Any, grid: int = 8, sigma_patches: float = 1.0)
         raise RuntimeError(f"oracle mask: {type(e).__name__}: {e}") from None
 
 
-def peak_map(psi: np.ndarray, sigma: float = 1.0) -> np.ndarray:
-    """``ata serve``'s ``attention_map = "peak:SIGMA"``: a Gaussian of ``sigma`` patches on ``psi``'s first maximum."""
-    r0, c0 = np.unravel_index(int(np.argmax(psi)), psi.shape)
+def peak_cells(psi: np.ndarray, count: int = 1) -> list[tuple[int, int]]:
+    """Up to ``count`` cells of ``psi``, highest first, none next to (8-neighbourhood) an earlier one;
+    ties go to the first in row-major order (as ``ata serve``'s ``peaks:K``)."""
+    free = np.ones(psi.shape, dtype=bool)
+    cells: list[tuple[int, int]] = []
+    while len(cells) < count and free.any():
+        r, c = np.unravel_index(int(np.argmax(np.where(free, psi, -np.inf))), psi.shape)
+        cells.append((int(r), int(c)))
+        free[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2] = False
+    return cells
+
+
+def peak_map(psi: np.ndarray, sigma: float = 1.0, count: int = 1) -> np.ndarray:
+    """``ata serve``'s ``attention_map = "peaks:COUNT:SIGMA"``: Gaussians of ``sigma`` patches on
+    ``psi``'s ``count`` highest peaks (:func:`peak_cells`), combined by their maximum."""
     rr, cc = np.indices(psi.shape)
-    return np.exp(-0.5 * ((rr - r0) ** 2 + (cc - c0) ** 2) / sigma**2)
+    out = np.zeros(psi.shape)
+    for r0, c0 in peak_cells(psi, count):
+        out = np.maximum(out, np.exp(-0.5 * ((rr - r0) ** 2 + (cc - c0) ** 2) / sigma**2))
+    return out
 
 
-def parse_attention_map(text: str) -> float | None:
-    """``raw`` -> None, ``peak`` -> 1.0, ``peak:SIGMA`` -> SIGMA (as ``ata serve --attention-map``)."""
+def parse_attention_map(text: str) -> tuple[int, float] | None:
+    """``raw`` -> None; ``peak`` -> (1, 1.0), ``peak:SIGMA`` -> (1, SIGMA), ``peaks:K`` -> (K, 1.0),
+    ``peaks:K:SIGMA`` -> (K, SIGMA) (as ``ata serve --attention-map``)."""
     t = text.strip()
     if t in ("raw", ""):
         return None
+    count, sigma = "1", "1"
     if t == "peak":
-        return 1.0
-    if t.startswith("peak:"):
-        try:
-            sigma = float(t[5:])
-        except ValueError:
-            sigma = float("nan")
-        if np.isfinite(sigma) and sigma > 0:
-            return sigma
-    raise ValueError(f"--attention-map: must be raw, peak or peak:SIGMA with SIGMA > 0, got {text!r}")
+        pass
+    elif t.startswith("peak:"):
+        sigma = t[5:]
+    elif t.startswith("peaks:"):
+        count, _, sigma = t[6:].partition(":")
+        sigma = sigma or "1"
+    else:
+        count = ""
+    try:
+        k, s = int(count), float(sigma)
+    except ValueError:
+        k, s = 0, float("nan")
+    if 1 <= k <= 16 and np.isfinite(s) and s > 0:
+        return k, s
+    raise ValueError(
+        "--attention-map: must be raw, peak, peak:SIGMA, peaks:K or peaks:K:SIGMA with SIGMA > 0 and K in 1..16, "
+        f"got {text!r}"
+    )
 
 
 def self_guided(obs: Any, layer: int, contrast: float, peak: bool = False) -> Any:
@@ -319,7 +345,7 @@ def start_server(
 ) -> tuple[subprocess.Popen[bytes], str]:
     """Start ``ata serve --backend onnx:MODEL`` on a free port; returns the process and its address.
 
-    ``attention_map``: the server's ``--attention-map`` (``raw``, the paper's mask, or ``peak[:SIGMA]``).
+    ``attention_map``: the server's ``--attention-map`` (``raw``, the paper's mask, ``peak[:SIGMA]`` or ``peaks:K[:SIGMA]``).
     """
     if not ata_bin.is_file():
         raise FileNotFoundError(f"--ata-bin: {ata_bin} not found (build it: cargo build -p ata)")
@@ -453,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--random-blur-p", type=float, default=0.1)
     ap.add_argument("--contrast", type=float, default=1.0, help="z-score factor of the selfmask arm")
     ap.add_argument("--attention-map", default="raw",
-                    help="the started server's --attention-map: raw (the paper's mask) or peak[:SIGMA]")
+                    help="the started server's --attention-map: raw (the paper's mask), peak[:SIGMA] or peaks:K[:SIGMA]")
     ap.add_argument("--exec", type=int, default=2, help="actions executed from each chunk")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--pictures", type=int, default=3, help="guided frames per arm picture (0: none)")
@@ -479,10 +505,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 1:
         ap.error(f"--workers: must be >= 1, got {args.workers}")
     try:
-        peak_sigma = parse_attention_map(args.attention_map)
+        peaks = parse_attention_map(args.attention_map)
     except ValueError as e:
         ap.error(str(e))
-    if args.server is not None and peak_sigma is not None:
+    if args.server is not None and peaks is not None:
         ap.error("--attention-map: sets the started server's option; with --server, set it on that server")
     try:
         seeds = seed_list(args.seeds, args.episodes)
@@ -563,7 +589,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.sweep or args.sweep_ata:
         bases = {r.suite: r for r in arm_results if r.arm == "baseline"}
         (out / "sweep.md").write_text(_sweep_table(arm_results, bases))
-    pics = write_pictures(results, args.model, out / "pictures", peak_sigma) if args.pictures else []
+    pics = write_pictures(results, args.model, out / "pictures", peaks) if args.pictures else []
     (out / "run.json").write_text(json.dumps({
         "command": command, "wall_s": round(wall, 1), "seeds": [seeds[0], seeds[-1]], "suites": suites,
         "arms": [a.__dict__ for a in arms], "exec": args.exec, "workers": args.workers, "model": str(args.model),
@@ -577,11 +603,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def write_pictures(
-    results: list[dict[str, Any]], model: Path, out: Path, peak_sigma: float | None = None
+    results: list[dict[str, Any]], model: Path, out: Path, peaks: tuple[int, float] | None = None
 ) -> list[Path]:
     """One picture per suite and arm from the frames the workers kept (see the module doc).
 
-    ``peak_sigma``: the server ran with ``--attention-map peak:SIGMA``; masks use that map.
+    ``peaks``: (K, SIGMA) when the server ran with ``--attention-map peaks:K:SIGMA``; masks use that map.
     """
     kept = [r for r in results if r["frames"]]
     if not kept:
@@ -611,7 +637,7 @@ def write_pictures(
                  "state": np.asarray(fr["state"], dtype=np.float32)[None]}
         att = sess.run(["attention"], feeds)[0]
         heads = att[0, layer, :, off : off + rows * cols].reshape(-1, rows, cols)
-        return heads if peak_sigma is None else peak_map(heads.mean(axis=0), peak_sigma)[None]
+        return heads if peaks is None else peak_map(heads.mean(axis=0), peaks[1], peaks[0])[None]
 
     out.mkdir(parents=True, exist_ok=True)
     written = []
