@@ -106,10 +106,16 @@ pub async fn read_header<R: AsyncRead + Unpin>(r: &mut R) -> io::Result<Option<H
     Header::decode(&b).map(Some).map_err(|e| io::Error::new(io::ErrorKind::InvalidData, e))
 }
 
-/// Reads a body of `len` bytes.
+/// Reads a body of `len` bytes (into fresh memory, not zeroed first).
 pub async fn read_body<R: AsyncRead + Unpin>(r: &mut R, len: u32) -> io::Result<Bytes> {
-    let mut body = BytesMut::zeroed(len as usize);
-    r.read_exact(&mut body).await?;
+    let len = len as usize;
+    let mut body = BytesMut::with_capacity(len);
+    let mut rest = r.take(len as u64);
+    while body.len() < len {
+        if rest.read_buf(&mut body).await? == 0 {
+            return Err(io::Error::new(io::ErrorKind::UnexpectedEof, "stream ended inside a frame"));
+        }
+    }
     Ok(body.freeze())
 }
 
@@ -168,5 +174,11 @@ mod tests {
         assert!(read_header(&mut cut).await.is_err(), "a stream cut inside a header is an error");
         let mut short = &b"ab"[..];
         assert!(skip_body(&mut short, 5).await.is_err());
+        let mut short = &b"abc"[..];
+        let e = read_body(&mut short, 5).await.unwrap_err();
+        assert_eq!(e.kind(), io::ErrorKind::UnexpectedEof);
+        let mut more = &b"abcdef"[..];
+        assert_eq!(&read_body(&mut more, 4).await.unwrap()[..], b"abcd", "reads no further");
+        assert_eq!(more, b"ef");
     }
 }
