@@ -113,7 +113,10 @@ pub async fn read_body<R: AsyncRead + Unpin>(r: &mut R, len: u32) -> io::Result<
     let mut rest = r.take(len as u64);
     while body.len() < len {
         if rest.read_buf(&mut body).await? == 0 {
-            return Err(io::Error::new(io::ErrorKind::UnexpectedEof, "stream ended inside a frame"));
+            return Err(io::Error::new(
+                io::ErrorKind::UnexpectedEof,
+                "stream ended inside a frame",
+            ));
         }
     }
     Ok(body.freeze())
