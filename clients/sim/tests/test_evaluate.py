@@ -207,7 +207,8 @@ def test_selfmask_arm_is_attn_at_contrast_one_and_sharper_above() -> None:
     arm = evaluate.make_arm("selfpeak", 2, "1", -1, 0.1)
     assert arm.peak and arm.selfmask_freq == "1"
     assert evaluate.parse_attention_map("raw") is None and evaluate.parse_attention_map("peak:1.5") == (1, 1.5)
-    assert evaluate.parse_attention_map("peaks:3") == (3, 1.0) and evaluate.parse_attention_map("peaks:2:0.5") == (2, 0.5)
+    assert evaluate.parse_attention_map("peaks:3") == (3, 1.0)
+    assert evaluate.parse_attention_map("peaks:2:0.5") == (2, 0.5)
     for bad in ("peak:0", "peaks:0", "peaks:17", "peaks:x", "peaks:2:0", "gauss"):
         with pytest.raises(ValueError, match="attention-map"):
             evaluate.parse_attention_map(bad)

@@ -345,7 +345,8 @@ def start_server(
 ) -> tuple[subprocess.Popen[bytes], str]:
     """Start ``ata serve --backend onnx:MODEL`` on a free port; returns the process and its address.
 
-    ``attention_map``: the server's ``--attention-map`` (``raw``, the paper's mask, ``peak[:SIGMA]`` or ``peaks:K[:SIGMA]``).
+    ``attention_map``: the server's ``--attention-map`` (``raw``, the paper's mask, ``peak[:SIGMA]`` or
+    ``peaks:K[:SIGMA]``).
     """
     if not ata_bin.is_file():
         raise FileNotFoundError(f"--ata-bin: {ata_bin} not found (build it: cargo build -p ata)")
@@ -479,7 +480,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--random-blur-p", type=float, default=0.1)
     ap.add_argument("--contrast", type=float, default=1.0, help="z-score factor of the selfmask arm")
     ap.add_argument("--attention-map", default="raw",
-                    help="the started server's --attention-map: raw (the paper's mask), peak[:SIGMA] or peaks:K[:SIGMA]")
+                    help="the started server's --attention-map: raw (the paper's mask), peak[:SIGMA], peaks:K[:SIGMA]")
     ap.add_argument("--exec", type=int, default=2, help="actions executed from each chunk")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--pictures", type=int, default=3, help="guided frames per arm picture (0: none)")
