@@ -87,7 +87,7 @@ def _first_frames(
             yield seed, (x, ids, st), names, uv, env.scene.target.name
 
 
-def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict[str, float]:
+def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict[str, Any]:
     """Attention-peak-on-target share and mass near the target over ``seeds`` of ``suite``."""
     model, _ = load_policy(weights)
     cfg = model.cfg
