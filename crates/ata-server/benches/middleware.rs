@@ -15,7 +15,9 @@
 //!    the extra hop by itself, which bounds what any proxy can add from below. (e) proxy over
 //!    IPC: the middleware reaches the same policy server over ata's IPC protocol
 //!    (`--backend ipc:///path`: the backend messages as frames on a Unix socket, no HTTP/2);
-//!    the client still reaches the middleware over gRPC/TCP.
+//!    the client still reaches the middleware over gRPC/TCP. (f) proxy over IPC co-located:
+//!    (e) with the policy server and the middleware on one-worker runtimes pinned to one CPU,
+//!    the client on the other; its own baseline, the same pinned policy server called directly.
 //! 2. Guided-step throughput: 64 concurrent episodes, attention guidance on every step
 //!    (probe + mask + blend) plus the action cone on step 0, with the in-process mock policy,
 //!    the 64 clients in the same process.
@@ -25,8 +27,8 @@
 //! `ATA_BENCH_BLOCK` (latency paths take turns in blocks of this many calls, default 100: each
 //! path is timed in steady state, as a controller calls one middleware, and every path sees
 //! the same drift; 1 interleaves single calls, so each call follows other paths' work),
-//! `ATA_BENCH_ONLY` (`components`, `latency` or `throughput`), `ATA_BENCH_VIEW=1` (live view
-//! on: each step keeps its snapshot).
+//! `ATA_BENCH_ONLY` (`components`, `latency`, `colocated` or `throughput`), `ATA_BENCH_VIEW=1`
+//! (live view on: each step keeps its snapshot).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::sync::Arc;
@@ -398,6 +400,112 @@ fn latency(samples: usize, threads: usize, block: usize) {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A one-worker runtime (built as [`ata_server::server_runtime`] builds `ata serve`'s) whose
+/// threads run only on `core`.
+fn pinned_runtime(core: core_affinity::CoreId) -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .on_thread_start(move || {
+            core_affinity::set_for_current(core);
+        })
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// Unguided-step latency with the middleware and the policy server co-located on one CPU, each
+/// on a one-worker runtime pinned there (as `TOKIO_WORKER_THREADS=1 taskset -c 1 ata serve`
+/// beside a policy server under the same `taskset`, or one compose `cpuset`, would run them),
+/// the client on another CPU. The IPC hop between middleware and policy then wakes a thread on
+/// the CPU that is about to wait, not an idle one. Baseline: the client calls the same policy
+/// server's `PolicyBackend.Predict` over gRPC/TCP.
+fn colocated(samples: usize, block: usize) {
+    let Some(cores) = core_affinity::get_core_ids().filter(|c| c.len() >= 2) else {
+        println!("co-located on one CPU: skipped (needs 2 CPUs)");
+        return;
+    };
+    let (client_core, server_core) = (cores[0], cores[1]);
+    let backend_rt = pinned_runtime(server_core);
+    let middleware_rt = pinned_runtime(server_core);
+    let mock: Arc<dyn Backend> = Arc::new(MockBackend::default());
+    let listener = backend_rt
+        .block_on(async { ata_backend_grpc::net::bind("127.0.0.1:0".parse().unwrap()) })
+        .unwrap();
+    let backend_addr = listener.local_addr().unwrap();
+    backend_rt.spawn(serve_backend(
+        listener,
+        Arc::clone(&mock),
+        DecodeLimits::default(),
+        std::future::pending(),
+    ));
+    let dir = std::env::temp_dir().join(format!("ata-bench-pinned-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let socket = dir.join("policy.ipc");
+    let ipc_listener =
+        backend_rt.block_on(async { ata_backend_grpc::net::bind_unix(&socket) }).unwrap();
+    let (stop_ipc, ipc_stopped) = tokio::sync::oneshot::channel::<()>();
+    let ipc_server = backend_rt.spawn(ata_backend_ipc::serve_backend_ipc(
+        ipc_listener,
+        mock,
+        DecodeLimits::default(),
+        async {
+            let _ = ipc_stopped.await;
+        },
+    ));
+    let target = format!("ipc://{}", socket.display());
+    let proxy = middleware_rt.block_on(async {
+        let ipc = ata_backend_ipc::IpcBackend::connect_lazy(&target, Default::default()).unwrap();
+        ata_server::start(bench_config(), Arc::new(ipc)).await.unwrap()
+    });
+    let proxy_addr = proxy.addr;
+    let client = std::thread::spawn(move || {
+        core_affinity::set_for_current(client_core);
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        rt.block_on(async {
+            let mut direct = PolicyBackendClient::new(channel(backend_addr).await);
+            let mut through = AtaServiceClient::new(channel(proxy_addr).await);
+            let data = frame(1);
+            let predict = |step: u64| pb::PredictRequest {
+                observation: Some(observation(data.clone())),
+                context: Some(pb::CallContext { episode_id: String::new(), step }),
+            };
+            let act = |step: u64| pb::ActRequest {
+                observation: Some(observation(data.clone())),
+                step: Some(step),
+                ..Default::default()
+            };
+            for i in 0..300 {
+                direct.predict(predict(i)).await.unwrap();
+                through.act(act(i)).await.unwrap();
+            }
+            let (mut d, mut p) = (Vec::new(), Vec::new());
+            for round in 0..samples.div_ceil(block) {
+                for j in 0..block {
+                    let i = (round * block + j) as u64;
+                    drop(timed!(d, direct.predict(predict(i)).await.unwrap()));
+                }
+                for j in 0..block {
+                    let i = (round * block + j) as u64;
+                    drop(timed!(p, through.act(act(i)).await.unwrap()));
+                }
+            }
+            (Series(d), Series(p))
+        })
+    });
+    let (direct, through) = client.join().unwrap();
+    println!(
+        "co-located on one CPU (policy server and middleware: one worker each, pinned to CPU {}; client on CPU {}):",
+        server_core.id, client_core.id
+    );
+    direct.show("direct: PolicyBackend.Predict");
+    through.show("middleware proxy over IPC: Act -> Predict");
+    through.added(&direct, "proxy over IPC, co-located");
+    middleware_rt.block_on(async { proxy.stop().await.unwrap() });
+    let _ = stop_ipc.send(());
+    backend_rt.block_on(ipc_server).unwrap().unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 async fn throughput(episodes: usize, window: Duration) {
     let mut config = bench_config();
     config.guidance.attention_freq = Some("1".into());
@@ -552,8 +660,12 @@ fn main() {
     if only.is_empty() || only == "components" {
         components();
     }
+    let block = env_or("ATA_BENCH_BLOCK", 100usize).max(1);
     if only.is_empty() || only == "latency" {
-        latency(samples, threads, env_or("ATA_BENCH_BLOCK", 100usize).max(1));
+        latency(samples, threads, block);
+    }
+    if only.is_empty() || only == "colocated" {
+        colocated(samples, block);
     }
     rt.block_on(async {
         if only.is_empty() || only == "throughput" {
