@@ -4,6 +4,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 scripts/setup.sh --torch
+scripts/lint.sh
 
 echo "== cargo build"
 cargo build --workspace --all-targets --locked

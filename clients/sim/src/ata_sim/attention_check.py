@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from .evaluate import peak_cells, seed_list
-from .policy import load_policy, preprocess_image, state_vector, tokenize
+from .policy import Block, load_policy, preprocess_image, state_vector, tokenize
 
 __all__ = ["check_suite", "every_query", "main", "split_by_attention"]
 
@@ -127,14 +127,14 @@ def every_query(weights: Path, suite: str, seeds: list[int]) -> list[tuple[str, 
     centres = (np.arange(g) + 0.5) * patch - 0.5
     full: list[torch.Tensor] = []
 
-    def keep_weights(module: torch.nn.Module, args: tuple[torch.Tensor, torch.Tensor], _out: object) -> None:
+    def keep_weights(module: Any, args: tuple[torch.Tensor, torch.Tensor], _out: object) -> None:
         x, bias = args  # the layer's full attention, recomputed from its own q and k
         b, s, _ = x.shape
         qkv = module.qkv(x).reshape(b, s, 3, module.heads, module.head_dim).permute(2, 0, 3, 1, 4)
         logits = (qkv[0] @ qkv[1].transpose(-1, -2)) / np.sqrt(module.head_dim) + bias
         full.append(logits.softmax(dim=-1)[0])
 
-    hooks = [block.attn.register_forward_hook(keep_weights) for block in model.blocks]
+    hooks = [block.attn.register_forward_hook(keep_weights) for block in model.blocks if isinstance(block, Block)]
     hits: dict[str, list[bool]] = {}
     try:
         for _, inputs, names, uv, target in _first_frames(cfg, suite, seeds):
@@ -145,8 +145,8 @@ def every_query(weights: Path, suite: str, seeds: list[int]) -> list[tuple[str, 
             text = [ni + i for i in range(nt) if words[i]]
             state_row, readout = ni + nt, ni + nt + 1
             maps: dict[str, np.ndarray] = {}
-            for layer, w in enumerate(full):
-                w = w.numpy()
+            for layer, layer_weights in enumerate(full):
+                w = layer_weights.numpy()
                 maps[f"layer {layer} readout, head mean"] = w[:, readout, :ni].mean(0)
                 for h in range(w.shape[0]):
                     maps[f"layer {layer} readout, head {h}"] = w[h, readout, :ni]

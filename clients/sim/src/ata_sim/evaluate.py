@@ -566,9 +566,9 @@ def main(argv: list[str] | None = None) -> int:
                 proc.kill()
     wall = time.monotonic() - t_start
 
-    with (out / "episodes.jsonl").open("w") as f:
+    with (out / "episodes.jsonl").open("w") as jsonl:
         for r in sorted(results, key=lambda r: (r["suite"], r["arm"], r["seed"])):
-            f.write(json.dumps({k: v for k, v in r.items() if k != "frames"}) + "\n")
+            jsonl.write(json.dumps({k: v for k, v in r.items() if k != "frames"}) + "\n")
     arm_results: list[ArmResult] = []
     for suite in suites:
         for arm in arms:

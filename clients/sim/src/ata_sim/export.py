@@ -68,8 +68,8 @@ def _example_inputs(cfg: PolicyConfig) -> tuple[torch.Tensor, torch.Tensor, torc
 
 def random_feeds(cfg: PolicyConfig, rng: np.random.Generator, text: str) -> dict[str, np.ndarray]:
     """One random observation as the backend would feed it (``image_<camera>``, ``instruction``, ``state``)."""
-    img = rng.integers(0, 256, size=(cfg.image_size, cfg.image_size, 3)).astype(np.float32) / 255.0
-    img = (img - np.asarray(cfg.image_mean, dtype=np.float32)) / np.asarray(cfg.image_std, dtype=np.float32)
+    pixels = rng.integers(0, 256, size=(cfg.image_size, cfg.image_size, 3)).astype(np.float32) / 255.0
+    img = (pixels - np.asarray(cfg.image_mean, dtype=np.float32)) / np.asarray(cfg.image_std, dtype=np.float32)
     state = np.asarray(cfg.state_offset, dtype=np.float32) + rng.normal(size=cfg.state_dim).astype(
         np.float32
     ) * np.asarray(cfg.state_scale, dtype=np.float32)

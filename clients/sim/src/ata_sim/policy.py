@@ -191,6 +191,14 @@ class Block(nn.Module):
 class VlaPolicy(nn.Module):
     """The policy; see the module docstring for the sequence layout."""
 
+    # Buffers (``register_buffer``), declared for type checkers.
+    coord_grid: torch.Tensor
+    observer_hide: torch.Tensor
+    action_scale: torch.Tensor
+    action_offset: torch.Tensor
+    state_offset: torch.Tensor
+    state_scale: torch.Tensor
+
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
         self.cfg = cfg
@@ -202,8 +210,10 @@ class VlaPolicy(nn.Module):
         )
         self.film = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 2 * 64)) if cfg.film else None
         if self.film is not None:
-            nn.init.zeros_(self.film[2].weight)
-            nn.init.zeros_(self.film[2].bias)
+            film_out = self.film[2]
+            assert isinstance(film_out, nn.Linear)
+            nn.init.zeros_(film_out.weight)
+            nn.init.zeros_(film_out.bias)
         self.img_pos = nn.Parameter(torch.randn(1, cfg.image_tokens, d) * 0.02)
         self.img_norm = nn.LayerNorm(d) if cfg.coords else nn.Identity()
         if cfg.coords:

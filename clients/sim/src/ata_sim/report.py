@@ -161,15 +161,15 @@ def write_tables(results: list[ArmResult], out: Path, title: str, notes: Sequenc
     head = ["Method", *suites, "Avg S.R.", "Avg S.I.C.↓", "Avg I.C.↓"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for arm in arms:
-        rows = [by.get((s, arm)) for s in suites]
+        rows = [by.get((suite, arm)) for suite in suites]
         cells = []
-        for r in rows:
-            if r is None:
+        for row in rows:
+            if row is None:
                 cells.append("-")
                 continue
-            lo, hi = wilson(r.successes, r.n)
-            cells.append(f"{100 * r.rate:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]")
-        got = [r for r in rows if r is not None]
+            lo, hi = wilson(row.successes, row.n)
+            cells.append(f"{100 * row.rate:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]")
+        got = [row for row in rows if row is not None]
         avg = float(np.mean([r.rate for r in got])) * 100 if got else float("nan")
         sic = float(np.nanmean([r.sic for r in got])) if got and any(r.successes for r in got) else float("nan")
         ic = float(np.mean([r.ic for r in got])) if got else float("nan")
@@ -183,9 +183,9 @@ def write_tables(results: list[ArmResult], out: Path, title: str, notes: Sequenc
             if arm == "baseline":
                 continue
             cells = []
-            for s in suites:
-                r = by.get((s, arm))
-                pd = _paired(r, base[s]) if r is not None else None
+            for suite in suites:
+                res = by.get((suite, arm))
+                pd = _paired(res, base[suite]) if res is not None else None
                 cells.append("-" if pd is None else f"{100 * pd[0]:+.1f} [{100 * pd[1]:+.1f}, {100 * pd[2]:+.1f}]")
             lines.append(f"| {arm} | " + " | ".join(cells) + " |")
         lines.append("")
@@ -236,7 +236,7 @@ def blur9(image: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
 
 
 def guided_strip(
-    frames: list[Mapping[str, Any]], ref: ModuleType, attention_fn: Any, scale: int = 4
+    frames: Sequence[Mapping[str, Any]], ref: ModuleType, attention_fn: Any, scale: int = 4
 ) -> npt.NDArray[np.uint8] | None:
     """Rows of ``frame | mask | guided frame`` for frames the server guided.
 

@@ -196,18 +196,18 @@ def object_pixels(
     return _project_uv(pts, cam, size)
 
 
-def normalisation(data: DemoSet) -> dict[str, tuple[float, ...]]:
-    """Action scale/offset and state offset/scale from the data (saved inside the model)."""
+def normalised(cfg: PolicyConfig, data: DemoSet) -> PolicyConfig:
+    """``cfg`` with action scale/offset and state offset/scale from the data (saved inside the model)."""
     amax = np.abs(data.actions[:, :3]).max(axis=0)
-    scale = (*(float(max(v, 1e-4)) for v in amax), 1.0)
     s_mean = data.states.mean(axis=0)
     s_std = data.states.std(axis=0)
-    return {
-        "action_scale": scale,
-        "action_offset": (0.0, 0.0, 0.0, 0.0),
-        "state_offset": tuple(float(v) for v in s_mean),
-        "state_scale": tuple(float(max(v, 1e-3)) for v in s_std),
-    }
+    return replace(
+        cfg,
+        action_scale=(*(float(max(v, 1e-4)) for v in amax), 1.0),
+        action_offset=(0.0, 0.0, 0.0, 0.0),
+        state_offset=tuple(float(v) for v in s_mean),
+        state_scale=tuple(float(max(v, 1e-3)) for v in s_std),
+    )
 
 
 def augment(images: torch.Tensor, shift: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
@@ -288,7 +288,7 @@ def train(
     if init is not None:  # continue from a checkpoint: its architecture and normalisation
         model, cfg = init, init.cfg
     else:
-        cfg = replace(cfg, **normalisation(data))
+        cfg = normalised(cfg, data)
         model = VlaPolicy(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
     layer = attn_layer if attn_layer >= 0 else cfg.layers + attn_layer
