@@ -171,6 +171,47 @@ impl Series {
     }
 }
 
+/// Serves `backend` as `ata.v1.PolicyBackend` on a loopback TCP port of `rt`; its address.
+fn serve_tcp(rt: &tokio::runtime::Runtime, backend: Arc<dyn Backend>) -> std::net::SocketAddr {
+    let listener =
+        rt.block_on(async { ata_backend_grpc::net::bind("127.0.0.1:0".parse().unwrap()) }).unwrap();
+    let addr = listener.local_addr().unwrap();
+    rt.spawn(serve_backend(listener, backend, DecodeLimits::default(), std::future::pending()));
+    addr
+}
+
+/// A server task on a Unix-domain socket and how to stop it.
+struct SocketServer<E> {
+    stop: tokio::sync::oneshot::Sender<()>,
+    task: tokio::task::JoinHandle<Result<(), E>>,
+}
+
+impl<E: std::fmt::Debug> SocketServer<E> {
+    fn stop(self, rt: &tokio::runtime::Runtime) {
+        let _ = self.stop.send(());
+        rt.block_on(self.task).unwrap().unwrap();
+    }
+}
+
+/// Serves `backend` over ata's IPC protocol on `socket`, on `rt`.
+fn serve_ipc(
+    rt: &tokio::runtime::Runtime,
+    backend: Arc<dyn Backend>,
+    socket: &std::path::Path,
+) -> SocketServer<std::io::Error> {
+    let listener = rt.block_on(async { ata_backend_grpc::net::bind_unix(socket) }).unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let task = rt.spawn(ata_backend_ipc::serve_backend_ipc(
+        listener,
+        backend,
+        DecodeLimits::default(),
+        async {
+            let _ = stopped.await;
+        },
+    ));
+    SocketServer { stop, task }
+}
+
 /// Unguided-step latency. The policy server and the middleware each run on their own runtime
 /// (as separate processes would, built by [`ata_server::server_runtime`] as `ata serve` and
 /// `ata mock-backend` build theirs); the client is a current-thread runtime. The policy server
@@ -181,44 +222,26 @@ fn latency(samples: usize, threads: usize, block: usize) {
     let middleware_rt = ata_server::server_runtime(Some(threads)).unwrap();
     // The policy server, on loopback TCP and on a Unix-domain socket.
     let mock: Arc<dyn Backend> = Arc::new(MockBackend::default());
-    let listener = backend_rt
-        .block_on(async { ata_backend_grpc::net::bind("127.0.0.1:0".parse().unwrap()) })
-        .unwrap();
-    let backend_addr = listener.local_addr().unwrap();
-    backend_rt.spawn(serve_backend(
-        listener,
-        Arc::clone(&mock),
-        DecodeLimits::default(),
-        std::future::pending(),
-    ));
+    let backend_addr = serve_tcp(&backend_rt, Arc::clone(&mock));
     let dir = std::env::temp_dir().join(format!("ata-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let socket = dir.join("policy.sock");
     let unix_listener =
         backend_rt.block_on(async { ata_backend_grpc::net::bind_unix(&socket) }).unwrap();
-    let (stop_unix, unix_stopped) = tokio::sync::oneshot::channel::<()>();
-    let unix_server = backend_rt.spawn(ata_backend_grpc::serve_backend_unix(
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let task = backend_rt.spawn(ata_backend_grpc::serve_backend_unix(
         unix_listener,
         mock,
         DecodeLimits::default(),
         async {
-            let _ = unix_stopped.await;
+            let _ = stopped.await;
         },
     ));
+    let unix_server = SocketServer { stop, task };
     let unix_target = format!("unix://{}", socket.display());
     // And over ata's IPC protocol.
     let ipc_socket = dir.join("policy.ipc");
-    let ipc_listener =
-        backend_rt.block_on(async { ata_backend_grpc::net::bind_unix(&ipc_socket) }).unwrap();
-    let (stop_ipc, ipc_stopped) = tokio::sync::oneshot::channel::<()>();
-    let ipc_server = backend_rt.spawn(ata_backend_ipc::serve_backend_ipc(
-        ipc_listener,
-        Arc::new(MockBackend::default()),
-        DecodeLimits::default(),
-        async {
-            let _ = ipc_stopped.await;
-        },
-    ));
+    let ipc_server = serve_ipc(&backend_rt, Arc::new(MockBackend::default()), &ipc_socket);
     let ipc_target = format!("ipc://{}", ipc_socket.display());
     let ipc_backend = || {
         ata_backend_ipc::IpcBackend::connect_lazy(&ipc_target, GrpcBackendOptions::default())
@@ -393,10 +416,8 @@ fn latency(samples: usize, threads: usize, block: usize) {
         proxy_ipc.stop().await.unwrap();
         embedded.stop().await.unwrap();
     });
-    let _ = stop_unix.send(());
-    backend_rt.block_on(unix_server).unwrap().unwrap();
-    let _ = stop_ipc.send(());
-    backend_rt.block_on(ipc_server).unwrap().unwrap();
+    unix_server.stop(&backend_rt);
+    ipc_server.stop(&backend_rt);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -428,30 +449,11 @@ fn colocated(samples: usize, block: usize) {
     let backend_rt = pinned_runtime(server_core);
     let middleware_rt = pinned_runtime(server_core);
     let mock: Arc<dyn Backend> = Arc::new(MockBackend::default());
-    let listener = backend_rt
-        .block_on(async { ata_backend_grpc::net::bind("127.0.0.1:0".parse().unwrap()) })
-        .unwrap();
-    let backend_addr = listener.local_addr().unwrap();
-    backend_rt.spawn(serve_backend(
-        listener,
-        Arc::clone(&mock),
-        DecodeLimits::default(),
-        std::future::pending(),
-    ));
+    let backend_addr = serve_tcp(&backend_rt, Arc::clone(&mock));
     let dir = std::env::temp_dir().join(format!("ata-bench-pinned-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let socket = dir.join("policy.ipc");
-    let ipc_listener =
-        backend_rt.block_on(async { ata_backend_grpc::net::bind_unix(&socket) }).unwrap();
-    let (stop_ipc, ipc_stopped) = tokio::sync::oneshot::channel::<()>();
-    let ipc_server = backend_rt.spawn(ata_backend_ipc::serve_backend_ipc(
-        ipc_listener,
-        mock,
-        DecodeLimits::default(),
-        async {
-            let _ = ipc_stopped.await;
-        },
-    ));
+    let ipc_server = serve_ipc(&backend_rt, mock, &socket);
     let target = format!("ipc://{}", socket.display());
     let proxy = middleware_rt.block_on(async {
         let ipc = ata_backend_ipc::IpcBackend::connect_lazy(&target, Default::default()).unwrap();
@@ -501,8 +503,7 @@ fn colocated(samples: usize, block: usize) {
     through.show("middleware proxy over IPC: Act -> Predict");
     through.added(&direct, "proxy over IPC, co-located");
     middleware_rt.block_on(async { proxy.stop().await.unwrap() });
-    let _ = stop_ipc.send(());
-    backend_rt.block_on(ipc_server).unwrap().unwrap();
+    ipc_server.stop(&backend_rt);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
