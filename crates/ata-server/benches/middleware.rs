@@ -101,6 +101,23 @@ fn observation(data: Bytes) -> pb::Observation {
     }
 }
 
+/// A `PolicyBackend.Predict` request for step `step` of a stateless episode.
+fn predict_request(data: &Bytes, step: u64) -> pb::PredictRequest {
+    pb::PredictRequest {
+        observation: Some(observation(data.clone())),
+        context: Some(pb::CallContext { episode_id: String::new(), step }),
+    }
+}
+
+/// An `AtaService.Act` request for step `step` (stateless: the step travels with the call).
+fn act_request(data: &Bytes, step: u64) -> pb::ActRequest {
+    pb::ActRequest {
+        observation: Some(observation(data.clone())),
+        step: Some(step),
+        ..Default::default()
+    }
+}
+
 /// Both paths use the same tuned client transport as the middleware's own backend client.
 async fn channel(addr: std::net::SocketAddr) -> Channel {
     ata_backend_grpc::channel(Endpoint::from_shared(format!("http://{addr}")).unwrap())
@@ -299,15 +316,8 @@ fn latency(samples: usize, threads: usize, block: usize) {
         )
         .unwrap();
         let context = |step: u64| ata_backend_core::CallContext { episode_id: String::new(), step };
-        let predict = |step: u64| pb::PredictRequest {
-            observation: Some(observation(data.clone())),
-            context: Some(pb::CallContext { episode_id: String::new(), step }),
-        };
-        let act = |step: u64| pb::ActRequest {
-            observation: Some(observation(data.clone())),
-            step: Some(step),
-            ..Default::default()
-        };
+        let predict = |step: u64| predict_request(&data, step);
+        let act = |step: u64| act_request(&data, step);
         // Warm up, then interleave the paths so drift and neighbours hit all alike.
         for i in 0..300 {
             direct.predict(predict(i)).await.unwrap();
@@ -467,15 +477,8 @@ fn colocated(samples: usize, block: usize) {
             let mut direct = PolicyBackendClient::new(channel(backend_addr).await);
             let mut through = AtaServiceClient::new(channel(proxy_addr).await);
             let data = frame(1);
-            let predict = |step: u64| pb::PredictRequest {
-                observation: Some(observation(data.clone())),
-                context: Some(pb::CallContext { episode_id: String::new(), step }),
-            };
-            let act = |step: u64| pb::ActRequest {
-                observation: Some(observation(data.clone())),
-                step: Some(step),
-                ..Default::default()
-            };
+            let predict = |step: u64| predict_request(&data, step);
+            let act = |step: u64| act_request(&data, step);
             for i in 0..300 {
                 direct.predict(predict(i)).await.unwrap();
                 through.act(act(i)).await.unwrap();
