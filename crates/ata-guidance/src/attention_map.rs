@@ -131,6 +131,8 @@ impl fmt::Display for AttentionMap {
 
 #[cfg(test)]
 mod tests {
+    use proptest::prelude::*;
+
     use super::*;
 
     fn peaks(count: usize, sigma: f64) -> AttentionMap {
@@ -208,5 +210,52 @@ mod tests {
             peaks(1, 1.0).apply(grid.clone()),
             AttentionMap::parse("peak").unwrap().apply(grid)
         );
+    }
+
+    proptest! {
+        /// On any grid: at most `count` peaks, none next to another, each the highest cell
+        /// not next to an earlier one; the map is 1 on each peak and within [0, 1] elsewhere.
+        #[test]
+        fn peaks_are_separated_maxima(
+            rows in 1usize..9,
+            cols in 1usize..9,
+            count in 1usize..=AttentionMap::MAX_PEAKS,
+            sigma in 0.25f64..4.0,
+            seed in any::<u64>(),
+        ) {
+            let mut x = seed | 1;
+            let values: Vec<f64> = (0..rows * cols)
+                .map(|_| {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    (x % 7) as f64 // few levels: ties are common
+                })
+                .collect();
+            let peaks = peak_cells(&values, cols, count);
+            prop_assert!(!peaks.is_empty() && peaks.len() <= count);
+            for (i, &(r, c)) in peaks.iter().enumerate() {
+                for &(pr, pc) in &peaks[..i] {
+                    prop_assert!(r.abs_diff(pr) > 1 || c.abs_diff(pc) > 1, "{peaks:?}");
+                }
+                let free = |j: usize| {
+                    peaks[..i].iter().all(|&(pr, pc)| (j / cols).abs_diff(pr) > 1 || (j % cols).abs_diff(pc) > 1)
+                };
+                let best = (0..values.len()).filter(|&j| free(j)).map(|j| values[j]).fold(f64::MIN, f64::max);
+                prop_assert_eq!(values[r * cols + c], best);
+            }
+            if peaks.len() < count {
+                // Fewer only when every cell is next to a chosen peak.
+                prop_assert!((0..values.len()).all(|j| peaks
+                    .iter()
+                    .any(|&(pr, pc)| (j / cols).abs_diff(pr) <= 1 && (j % cols).abs_diff(pc) <= 1)));
+            }
+            let grid = AttentionGrid::new(rows, cols, values).unwrap();
+            let map = AttentionMap::Peaks { count, sigma }.apply(grid);
+            for &(r, c) in &peaks {
+                prop_assert_eq!(map.values()[r * cols + c], 1.0);
+            }
+            prop_assert!(map.values().iter().all(|&v| (0.0..=1.0).contains(&v)));
+        }
     }
 }
