@@ -11,7 +11,7 @@
 # there and the middleware may connect to it. The controller still reaches ata over gRPC.
 #
 # On a small host, giving both containers the same CPU set (`cpuset: "1"` under each service,
-# and `TOKIO_WORKER_THREADS: "1"` for ata) keeps the IPC hop on one CPU: in
+# and `ATA_WORKER_THREADS: "1"` for ata) keeps the IPC hop on one CPU: in
 # `cargo bench -p ata-server --bench middleware` on 2 vCPUs that halved what the middleware
 # adds (see the README's Benchmarks section). Leave it out when the policy needs every core.
 services:

@@ -445,7 +445,7 @@ fn pinned_runtime(core: core_affinity::CoreId) -> tokio::runtime::Runtime {
 }
 
 /// Unguided-step latency with the middleware and the policy server co-located on one CPU, each
-/// on a one-worker runtime pinned there (as `TOKIO_WORKER_THREADS=1 taskset -c 1 ata serve`
+/// on a one-worker runtime pinned there (as `taskset -c 1 ata serve --worker-threads 1`
 /// beside a policy server under the same `taskset`, or one compose `cpuset`, would run them),
 /// the client on another CPU. The IPC hop between middleware and policy then wakes a thread on
 /// the CPU that is about to wait, not an idle one. Baseline: the client calls the same policy

@@ -144,6 +144,9 @@ impl Default for PoolSection {
     }
 }
 
+/// Most tokio worker threads `worker_threads` accepts.
+pub const MAX_WORKER_THREADS: usize = 1024;
+
 /// The whole server configuration. Every field has a working default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -177,6 +180,9 @@ pub struct Config {
     /// Most `Act` calls (unary or episode-stream steps) in flight at once; beyond it a call
     /// is answered RESOURCE_EXHAUSTED at once, not queued.
     pub max_in_flight: usize,
+    /// Tokio worker threads of the server; unset: one per CPU (or `TOKIO_WORKER_THREADS`).
+    /// 1 beside a co-located policy server pinned to the same CPU keeps the IPC hop on it.
+    pub worker_threads: Option<usize>,
     /// File holding the bearer token every controller call must carry
     /// (`authorization: Bearer <token>`); unset: no auth. Health checks stay open.
     pub auth_token_file: Option<PathBuf>,
@@ -230,6 +236,7 @@ impl Default for Config {
             max_message_bytes: ata_backend_grpc::DEFAULT_MAX_MESSAGE_BYTES,
             max_cameras: ata_backend_grpc::convert::DEFAULT_MAX_CAMERAS,
             max_in_flight: 256,
+            worker_threads: None,
             auth_token_file: None,
             tls_cert: None,
             tls_key: None,
@@ -300,6 +307,9 @@ pub struct ServeArgs {
     /// Most open episodes.
     #[arg(long, env = "ATA_MAX_EPISODES")]
     pub max_episodes: Option<u32>,
+    /// Tokio worker threads (default: one per CPU).
+    #[arg(long, env = "ATA_WORKER_THREADS")]
+    pub worker_threads: Option<usize>,
     /// Idle episode TTL, seconds.
     #[arg(long, env = "ATA_EPISODE_IDLE_TTL_S")]
     pub episode_idle_ttl_s: Option<u64>,
@@ -389,6 +399,9 @@ impl Config {
             backend_tls_cert => backend_tls_cert, backend_tls_key => backend_tls_key);
         set!(view_listen => view_listen, openpi_listen => openpi.listen,
             openpi_preset => openpi.preset);
+        if let Some(n) = args.worker_threads {
+            c.worker_threads = Some(n);
+        }
         if args.backend.is_some() {
             // A backend named by flag / ATA_BACKEND replaces the file's pool.
             c.backends.clear();
@@ -436,6 +449,11 @@ impl Config {
         }
         if self.max_episodes == 0 {
             bail!("max_episodes: must be > 0");
+        }
+        if let Some(n) = self.worker_threads
+            && !(1..=MAX_WORKER_THREADS).contains(&n)
+        {
+            bail!("worker_threads: must be 1..={MAX_WORKER_THREADS}, got {n}");
         }
         if self.max_pixels == 0 {
             bail!("max_pixels: must be > 0");
@@ -591,6 +609,21 @@ mod tests {
         assert_eq!(c.guidance.action_step, Some(-1));
         let round = Config::from_toml(&c.to_toml().unwrap()).unwrap();
         assert_eq!(round, c);
+    }
+
+    #[test]
+    fn worker_threads_from_file_and_flag() {
+        assert_eq!(Config::default().worker_threads, None);
+        let c = Config::from_toml("worker_threads = 2\n").unwrap();
+        assert_eq!(c.worker_threads, Some(2));
+        assert_eq!(Config::from_toml(&c.to_toml().unwrap()).unwrap(), c);
+        let args = ServeArgs { worker_threads: Some(1), ..Default::default() };
+        assert_eq!(Config::load(&args).unwrap().worker_threads, Some(1));
+        for n in [0, 5000] {
+            let args = ServeArgs { worker_threads: Some(n), ..Default::default() };
+            let e = Config::load(&args).unwrap_err();
+            assert!(format!("{e:#}").contains("worker_threads: must be 1..=1024"), "{e:#}");
+        }
     }
 
     #[test]

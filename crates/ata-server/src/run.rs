@@ -395,8 +395,8 @@ pub async fn shutdown_signal() {
     tokio::select! { _ = ctrl_c => {}, _ = term => {} }
 }
 
-fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
-    Ok(server_runtime(None)?)
+fn runtime(worker_threads: Option<usize>) -> anyhow::Result<tokio::runtime::Runtime> {
+    Ok(server_runtime(worker_threads)?)
 }
 
 /// The tokio runtime `ata serve` (and `ata mock-backend`) runs on: multi-threaded, one worker
@@ -421,7 +421,7 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     init_tracing(config.log_format, &config.log_filter)?;
-    runtime()?.block_on(async move {
+    runtime(config.worker_threads)?.block_on(async move {
         let (backend, collectors) = backend_and_collectors(&config)?;
         let server = start_with_collectors(config, backend, collectors).await?;
         // A closed stdout (a script that read the first line and went) must not kill the
@@ -470,13 +470,16 @@ pub struct MockBackendArgs {
     /// (`ata serve --backend ipc:///PATH`). A stale socket file is replaced.
     #[arg(long, env = "ATA_MOCK_IPC")]
     pub ipc: Option<std::path::PathBuf>,
+    /// Tokio worker threads (default: one per CPU).
+    #[arg(long, env = "ATA_MOCK_WORKER_THREADS", value_parser = clap::value_parser!(u16).range(1..))]
+    pub worker_threads: Option<u16>,
 }
 
 /// Runs the standalone mock backend until SIGINT/SIGTERM. Prints `listening on ADDR` on
 /// stdout once bound.
 pub fn mock_backend(args: MockBackendArgs) -> anyhow::Result<()> {
     init_tracing(LogFormat::Text, "info")?;
-    runtime()?.block_on(async move {
+    runtime(args.worker_threads.map(usize::from))?.block_on(async move {
         let config = MockConfig {
             predict_latency: Duration::from_micros(args.predict_latency_us),
             attention_latency: Duration::from_micros(args.attention_latency_us),
