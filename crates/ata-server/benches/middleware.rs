@@ -203,7 +203,22 @@ struct SocketServer<E> {
     task: tokio::task::JoinHandle<Result<(), E>>,
 }
 
-impl<E: std::fmt::Debug> SocketServer<E> {
+/// What a server on a [`SocketServer`] waits on to stop.
+type StopSignal = std::pin::Pin<Box<dyn std::future::Future<Output = ()> + Send>>;
+
+impl<E: std::fmt::Debug + Send + 'static> SocketServer<E> {
+    /// Spawns `serve(stop signal)` on `rt`.
+    fn spawn<F>(rt: &tokio::runtime::Runtime, serve: impl FnOnce(StopSignal) -> F) -> Self
+    where
+        F: std::future::Future<Output = Result<(), E>> + Send + 'static,
+    {
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let task = rt.spawn(serve(Box::pin(async {
+            let _ = stopped.await;
+        })));
+        Self { stop, task }
+    }
+
     fn stop(self, rt: &tokio::runtime::Runtime) {
         let _ = self.stop.send(());
         rt.block_on(self.task).unwrap().unwrap();
@@ -217,16 +232,9 @@ fn serve_ipc(
     socket: &std::path::Path,
 ) -> SocketServer<std::io::Error> {
     let listener = rt.block_on(async { ata_backend_grpc::net::bind_unix(socket) }).unwrap();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let task = rt.spawn(ata_backend_ipc::serve_backend_ipc(
-        listener,
-        backend,
-        DecodeLimits::default(),
-        async {
-            let _ = stopped.await;
-        },
-    ));
-    SocketServer { stop, task }
+    SocketServer::spawn(rt, |stopped| {
+        ata_backend_ipc::serve_backend_ipc(listener, backend, DecodeLimits::default(), stopped)
+    })
 }
 
 /// Unguided-step latency. The policy server and the middleware each run on their own runtime
@@ -245,16 +253,9 @@ fn latency(samples: usize, threads: usize, block: usize) {
     let socket = dir.join("policy.sock");
     let unix_listener =
         backend_rt.block_on(async { ata_backend_grpc::net::bind_unix(&socket) }).unwrap();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let task = backend_rt.spawn(ata_backend_grpc::serve_backend_unix(
-        unix_listener,
-        mock,
-        DecodeLimits::default(),
-        async {
-            let _ = stopped.await;
-        },
-    ));
-    let unix_server = SocketServer { stop, task };
+    let unix_server = SocketServer::spawn(&backend_rt, |stopped| {
+        ata_backend_grpc::serve_backend_unix(unix_listener, mock, DecodeLimits::default(), stopped)
+    });
     let unix_target = format!("unix://{}", socket.display());
     // And over ata's IPC protocol.
     let ipc_socket = dir.join("policy.ipc");

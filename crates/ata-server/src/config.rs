@@ -396,12 +396,10 @@ impl Config {
             max_cameras => max_cameras, max_in_flight => max_in_flight,
             auth_token_file => auth_token_file, tls_cert => tls_cert, tls_key => tls_key,
             tls_client_ca => tls_client_ca, backend_tls_ca => backend_tls_ca,
-            backend_tls_cert => backend_tls_cert, backend_tls_key => backend_tls_key);
+            backend_tls_cert => backend_tls_cert, backend_tls_key => backend_tls_key,
+            worker_threads => worker_threads);
         set!(view_listen => view_listen, openpi_listen => openpi.listen,
             openpi_preset => openpi.preset);
-        if let Some(n) = args.worker_threads {
-            c.worker_threads = Some(n);
-        }
         if args.backend.is_some() {
             // A backend named by flag / ATA_BACKEND replaces the file's pool.
             c.backends.clear();

@@ -395,10 +395,6 @@ pub async fn shutdown_signal() {
     tokio::select! { _ = ctrl_c => {}, _ = term => {} }
 }
 
-fn runtime(worker_threads: Option<usize>) -> anyhow::Result<tokio::runtime::Runtime> {
-    Ok(server_runtime(worker_threads)?)
-}
-
 /// The tokio runtime `ata serve` (and `ata mock-backend`) runs on: multi-threaded, one worker
 /// per CPU unless `worker_threads` says otherwise (the benchmark builds its middleware with
 /// this too, so it measures what ships). Tokio's default scheduler settings measured best
@@ -421,7 +417,7 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     init_tracing(config.log_format, &config.log_filter)?;
-    runtime(config.worker_threads)?.block_on(async move {
+    server_runtime(config.worker_threads)?.block_on(async move {
         let (backend, collectors) = backend_and_collectors(&config)?;
         let server = start_with_collectors(config, backend, collectors).await?;
         // A closed stdout (a script that read the first line and went) must not kill the
@@ -479,7 +475,7 @@ pub struct MockBackendArgs {
 /// stdout once bound.
 pub fn mock_backend(args: MockBackendArgs) -> anyhow::Result<()> {
     init_tracing(LogFormat::Text, "info")?;
-    runtime(args.worker_threads.map(usize::from))?.block_on(async move {
+    server_runtime(args.worker_threads.map(usize::from))?.block_on(async move {
         let config = MockConfig {
             predict_latency: Duration::from_micros(args.predict_latency_us),
             attention_latency: Duration::from_micros(args.attention_latency_us),

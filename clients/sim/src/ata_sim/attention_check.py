@@ -103,10 +103,11 @@ def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict
             _, rows = model.forward_raw(*inputs)
         att = rows[0, layer].mean(dim=0)[: g * g].numpy().reshape(g, g)
         att = att / att.sum()
-        hit = _peak_on_target(att, g, centres, uv, names, target)
+        rank = _target_peak_rank(att, centres, uv, names, target)
+        hit = rank == "1"
         on_target += int(hit)
         per_seed[int(seed)] = hit
-        peak_rank[int(seed)] = _target_peak_rank(att, centres, uv, names, target)
+        peak_rank[int(seed)] = rank
         tu, tv = uv[names.index(target)]
         rr, cc = np.meshgrid(centres, centres, indexing="ij")
         near = (np.abs(rr - tv) <= 1.5 * patch) & (np.abs(cc - tu) <= 1.5 * patch)

@@ -228,14 +228,13 @@ def parse_attention_map(text: str) -> tuple[int, float] | None:
     t = text.strip()
     if t in ("raw", ""):
         return None
+    head, colon, rest = t.partition(":")
     count, sigma = "1", "1"
-    if t == "peak":
-        pass
-    elif t.startswith("peak:"):
-        sigma = t[5:]
-    elif t.startswith("peaks:"):
-        count, _, sigma = t[6:].partition(":")
-        sigma = sigma or "1"
+    if head == "peaks" and colon:
+        count, colon, sigma = rest.partition(":")
+        sigma = sigma if colon else "1"
+    elif head == "peak":
+        sigma = rest if colon else "1"
     else:
         count = ""
     try:
