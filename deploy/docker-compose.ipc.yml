@@ -14,6 +14,9 @@
 # and `ATA_WORKER_THREADS: "1"` for ata) keeps the IPC hop on one CPU: in
 # `cargo bench -p ata-server --bench middleware` on 2 vCPUs that halved what the middleware
 # adds (see the README's Benchmarks section). Leave it out when the policy needs every core.
+# Where idle CPUs are slow to wake (virtual machines), `ATA_CPU_WAKEUP_LATENCY_US: "0"` for ata
+# cut that again to a third there; it needs `devices: ["/dev/cpu_dma_latency"]` and a user
+# that may write that device (`user: "0"`), and costs power (idle CPUs poll).
 services:
   policy:
     environment:

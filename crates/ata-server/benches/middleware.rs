@@ -19,7 +19,10 @@
 //!    (e) with the policy server and the middleware on one-worker runtimes pinned to one CPU,
 //!    the client on the other; its own baseline, the same pinned policy server called directly.
 //!    Beside it, a middleware embedding the same mock policy on the same pinned runtime: the
-//!    difference between the two is what the IPC hop itself costs.
+//!    difference between the two is what the IPC hop itself costs. (f) runs twice: with the
+//!    host's CPU idle states, then with the CPUs' wake-up latency held at 0 µs
+//!    (`ata serve --cpu-wakeup-latency-us 0`; skipped without write access to
+//!    `/dev/cpu_dma_latency`).
 //! 2. Guided-step throughput: 64 concurrent episodes, attention guidance on every step
 //!    (probe + mask + blend) plus the action cone on step 0, with the in-process mock policy,
 //!    the 64 clients in the same process.
@@ -30,7 +33,8 @@
 //! path is timed in steady state, as a controller calls one middleware, and every path sees
 //! the same drift; 1 interleaves single calls, so each call follows other paths' work),
 //! `ATA_BENCH_ONLY` (`components`, `latency`, `colocated` or `throughput`), `ATA_BENCH_VIEW=1`
-//! (live view on: each step keeps its snapshot).
+//! (live view on: each step keeps its snapshot), `ATA_BENCH_CPU_WAKEUP_LATENCY_US` (hold this
+//! limit through the whole run, as `--cpu-wakeup-latency-us` does).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::sync::Arc;
@@ -45,6 +49,7 @@ use ata_backend_grpc::{DecodeLimits, GrpcBackend, GrpcBackendOptions, serve_back
 use ata_backend_mock::MockBackend;
 use ata_proto::v1 as pb;
 use ata_server::Config;
+use ata_server::cpu_latency::CpuWakeupLatency;
 use bytes::Bytes;
 use pb::ata_service_client::AtaServiceClient;
 use pb::policy_backend_client::PolicyBackendClient;
@@ -498,7 +503,7 @@ fn pinned_runtime(core: core_affinity::CoreId) -> tokio::runtime::Runtime {
 /// runtime embedding the same policy (no hop). Where the proxy's time goes: the policy's
 /// compute (timed inside each server), the proxy's backend call and whole call as it reports
 /// them, and the rest (the gRPC legs to the client), against the embedded middleware's.
-fn colocated(samples: usize, block: usize) {
+fn colocated(samples: usize, block: usize, idle: &str) {
     let Some(cores) = core_affinity::get_core_ids().filter(|c| c.len() >= 2) else {
         println!("co-located on one CPU: skipped (needs 2 CPUs)");
         return;
@@ -566,7 +571,7 @@ fn colocated(samples: usize, block: usize) {
     let [direct, through, call, outside, through_embedded, outside_embedded] =
         client.join().unwrap();
     println!(
-        "co-located on one CPU (policy server and middleware: one worker each, pinned to CPU {}; client on CPU {}):",
+        "co-located on one CPU (policy server and middleware: one worker each, pinned to CPU {}; client on CPU {}), {idle}:",
         server_core.id, client_core.id
     );
     direct.show("direct: PolicyBackend.Predict");
@@ -739,6 +744,11 @@ fn main() {
         "ata middleware benchmark ({threads} tokio worker threads, {} CPUs visible)",
         std::thread::available_parallelism().map_or(0, |n| n.get())
     );
+    let held = std::env::var("ATA_BENCH_CPU_WAKEUP_LATENCY_US").ok().map(|us| {
+        let held = CpuWakeupLatency::hold(us.parse().unwrap()).unwrap();
+        println!("CPUs' wake-up latency held at {} µs through the run", held.limit_us());
+        held
+    });
     let only = std::env::var("ATA_BENCH_ONLY").unwrap_or_default();
     if only.is_empty() || only == "components" {
         components();
@@ -748,7 +758,17 @@ fn main() {
         latency(samples, threads, block);
     }
     if only.is_empty() || only == "colocated" {
-        colocated(samples, block);
+        let held_at = |us: u32| format!("with the CPUs' wake-up latency held at {us} µs");
+        match &held {
+            Some(held) => colocated(samples, block, &held_at(held.limit_us())),
+            None => {
+                colocated(samples, block, "with the host's CPU idle states");
+                match CpuWakeupLatency::hold(0) {
+                    Ok(_held) => colocated(samples, block, &held_at(0)),
+                    Err(e) => println!("co-located, wake-up latency held: skipped ({e})"),
+                }
+            }
+        }
     }
     rt.block_on(async {
         if only.is_empty() || only == "throughput" {

@@ -8,6 +8,7 @@ use ata_guidance::{ActionCone, AttentionFrequency, AttentionMap, preset};
 use serde::{Deserialize, Serialize};
 
 pub use crate::backend_spec::BackendSpec;
+use crate::cpu_latency::MAX_CPU_WAKEUP_LATENCY_US;
 use crate::guidance::{FailMode, Fixed, Overrides};
 
 /// Log output format.
@@ -183,6 +184,11 @@ pub struct Config {
     /// Tokio worker threads of the server; unset: one per CPU (or `TOKIO_WORKER_THREADS`).
     /// 1 beside a co-located policy server pinned to the same CPU keeps the IPC hop on it.
     pub worker_threads: Option<usize>,
+    /// While serving, keep every CPU out of idle states that take longer than this many µs to
+    /// leave (Linux PM QoS, `/dev/cpu_dma_latency`; 0: idle CPUs poll instead of halting).
+    /// Cuts the wake-ups in each step where idle CPUs are slow to wake (virtual machines);
+    /// costs power. Needs write access to the device. Unset: the host's idle states.
+    pub cpu_wakeup_latency_us: Option<u32>,
     /// File holding the bearer token every controller call must carry
     /// (`authorization: Bearer <token>`); unset: no auth. Health checks stay open.
     pub auth_token_file: Option<PathBuf>,
@@ -237,6 +243,7 @@ impl Default for Config {
             max_cameras: ata_backend_grpc::convert::DEFAULT_MAX_CAMERAS,
             max_in_flight: 256,
             worker_threads: None,
+            cpu_wakeup_latency_us: None,
             auth_token_file: None,
             tls_cert: None,
             tls_key: None,
@@ -310,6 +317,10 @@ pub struct ServeArgs {
     /// Tokio worker threads (default: one per CPU).
     #[arg(long, env = "ATA_WORKER_THREADS")]
     pub worker_threads: Option<usize>,
+    /// Hold idle CPUs' wake-up latency at most this many µs while serving (Linux
+    /// /dev/cpu_dma_latency; 0: idle CPUs poll; costs power).
+    #[arg(long, env = "ATA_CPU_WAKEUP_LATENCY_US")]
+    pub cpu_wakeup_latency_us: Option<u32>,
     /// Idle episode TTL, seconds.
     #[arg(long, env = "ATA_EPISODE_IDLE_TTL_S")]
     pub episode_idle_ttl_s: Option<u64>,
@@ -397,7 +408,7 @@ impl Config {
             auth_token_file => auth_token_file, tls_cert => tls_cert, tls_key => tls_key,
             tls_client_ca => tls_client_ca, backend_tls_ca => backend_tls_ca,
             backend_tls_cert => backend_tls_cert, backend_tls_key => backend_tls_key,
-            worker_threads => worker_threads);
+            worker_threads => worker_threads, cpu_wakeup_latency_us => cpu_wakeup_latency_us);
         set!(view_listen => view_listen, openpi_listen => openpi.listen,
             openpi_preset => openpi.preset);
         if args.backend.is_some() {
@@ -452,6 +463,11 @@ impl Config {
             && !(1..=MAX_WORKER_THREADS).contains(&n)
         {
             bail!("worker_threads: must be 1..={MAX_WORKER_THREADS}, got {n}");
+        }
+        if let Some(us) = self.cpu_wakeup_latency_us
+            && us > MAX_CPU_WAKEUP_LATENCY_US
+        {
+            bail!("cpu_wakeup_latency_us: must be <= {MAX_CPU_WAKEUP_LATENCY_US}, got {us}");
         }
         if self.max_pixels == 0 {
             bail!("max_pixels: must be > 0");
@@ -622,6 +638,19 @@ mod tests {
             let e = Config::load(&args).unwrap_err();
             assert!(format!("{e:#}").contains("worker_threads: must be 1..=1024"), "{e:#}");
         }
+    }
+
+    #[test]
+    fn cpu_wakeup_latency_from_file_and_flag() {
+        assert_eq!(Config::default().cpu_wakeup_latency_us, None);
+        let c = Config::from_toml("cpu_wakeup_latency_us = 0\n").unwrap();
+        assert_eq!(c.cpu_wakeup_latency_us, Some(0));
+        assert_eq!(Config::from_toml(&c.to_toml().unwrap()).unwrap(), c);
+        let args = ServeArgs { cpu_wakeup_latency_us: Some(20), ..Default::default() };
+        assert_eq!(Config::load(&args).unwrap().cpu_wakeup_latency_us, Some(20));
+        let args = ServeArgs { cpu_wakeup_latency_us: Some(2_000_000), ..Default::default() };
+        let e = Config::load(&args).unwrap_err();
+        assert_eq!(format!("{e:#}"), "cpu_wakeup_latency_us: must be <= 1000000, got 2000000");
     }
 
     #[test]

@@ -7,6 +7,7 @@ mod app;
 pub mod auth;
 mod backend_spec;
 pub mod config;
+pub mod cpu_latency;
 pub mod error;
 pub mod guidance;
 pub mod live_view;

@@ -19,6 +19,7 @@ use tonic_health::ServingStatus;
 use crate::app::{App, HEALTH_SERVICES};
 use crate::auth::BearerAuth;
 use crate::config::{BackendSpec, Config, LogFormat, ServeArgs};
+use crate::cpu_latency::{CPU_LATENCY_DEVICE, CpuWakeupLatency};
 use crate::metrics::{Metrics, serve_metrics};
 use crate::pipeline::Pipeline;
 use crate::service::AtaServiceImpl;
@@ -417,6 +418,18 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     init_tracing(config.log_format, &config.log_filter)?;
+    let _wakeup_latency = match config.cpu_wakeup_latency_us {
+        Some(us) => {
+            let held = CpuWakeupLatency::hold(us)?;
+            tracing::info!(
+                limit_us = us,
+                in_force_us = held.in_force_us().ok(),
+                "holding the CPUs' wake-up latency ({CPU_LATENCY_DEVICE}) while serving"
+            );
+            Some(held)
+        }
+        None => None,
+    };
     server_runtime(config.worker_threads)?.block_on(async move {
         let (backend, collectors) = backend_and_collectors(&config)?;
         let server = start_with_collectors(config, backend, collectors).await?;
