@@ -8,7 +8,6 @@ use ata_guidance::{ActionCone, AttentionFrequency, AttentionMap, preset};
 use serde::{Deserialize, Serialize};
 
 pub use crate::backend_spec::BackendSpec;
-use crate::cpu_latency::MAX_CPU_WAKEUP_LATENCY_US;
 use crate::guidance::{FailMode, Fixed, Overrides};
 
 /// Log output format.
@@ -464,10 +463,8 @@ impl Config {
         {
             bail!("worker_threads: must be 1..={MAX_WORKER_THREADS}, got {n}");
         }
-        if let Some(us) = self.cpu_wakeup_latency_us
-            && us > MAX_CPU_WAKEUP_LATENCY_US
-        {
-            bail!("cpu_wakeup_latency_us: must be <= {MAX_CPU_WAKEUP_LATENCY_US}, got {us}");
+        if let Some(us) = self.cpu_wakeup_latency_us {
+            crate::cpu_latency::check_limit(us)?;
         }
         if self.max_pixels == 0 {
             bail!("max_pixels: must be > 0");

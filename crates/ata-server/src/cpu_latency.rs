@@ -21,6 +21,17 @@ pub const CPU_LATENCY_DEVICE: &str = "/dev/cpu_dma_latency";
 /// leave).
 pub const MAX_CPU_WAKEUP_LATENCY_US: u32 = 1_000_000;
 
+/// Checks `limit_us` against [`MAX_CPU_WAKEUP_LATENCY_US`] (the error names
+/// `cpu_wakeup_latency_us`).
+pub fn check_limit(limit_us: u32) -> anyhow::Result<()> {
+    if limit_us > MAX_CPU_WAKEUP_LATENCY_US {
+        anyhow::bail!(
+            "cpu_wakeup_latency_us: must be <= {MAX_CPU_WAKEUP_LATENCY_US}, got {limit_us}"
+        );
+    }
+    Ok(())
+}
+
 /// A limit on how long an idle CPU may take to wake, in force while this value lives: the
 /// open PM QoS request. Dropping it closes the device, which withdraws the request.
 #[derive(Debug)]
@@ -40,11 +51,7 @@ impl CpuWakeupLatency {
     /// writes `limit_us` as the native-endian 32-bit integer the kernel reads, and keeps the
     /// file open. Errors name `cpu_wakeup_latency_us`, the device and what to do.
     pub fn hold_at(device: &Path, limit_us: u32) -> anyhow::Result<Self> {
-        if limit_us > MAX_CPU_WAKEUP_LATENCY_US {
-            anyhow::bail!(
-                "cpu_wakeup_latency_us: must be <= {MAX_CPU_WAKEUP_LATENCY_US}, got {limit_us}"
-            );
-        }
+        check_limit(limit_us)?;
         let failed = |what: &str, e: std::io::Error| {
             anyhow::anyhow!(
                 "cpu_wakeup_latency_us: cannot hold the CPUs' wake-up latency at {limit_us} µs: \
