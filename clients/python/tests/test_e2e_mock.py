@@ -213,9 +213,9 @@ def test_explicit_steps_and_stateless_mode(client: AtaClient, py_mock: Any) -> N
         assert got.context.episode_id == "" and got.context.step == k
         np.testing.assert_array_equal(res.actions, mock_actions(got.observation, 8, 7))
     # the server's own check (the client API makes `step` a required argument of stateless act)
-    req = client._act_request(images, "", None, None, episode_id="", step=None, overrides=None, encoding=None)
+    parts, _ = client._act_parts(images, "", None, None, episode_id="", step=None, overrides=None, encoding=None)
     with pytest.raises(InvalidArgumentError, match="step: is required in stateless mode"):
-        client._call(client.stub.Act, req, 5.0)
+        client._call(client._act, b"".join(parts), 5.0)
 
 
 @pytest.mark.parametrize("encoding", ["png", "jpeg"])

@@ -3,6 +3,8 @@
 Modules:
 
 - ``ata_client.client``        -- controller client (``AtaClient``, ``Episode``, ``EpisodeStream``).
+- ``ata_client.aio``           -- the same on ``grpc.aio`` (``AsyncAtaClient``).
+- ``ata_client.wire``          -- the Act hot path: ``ActRequest`` encoded as bytes, replies read lazily.
 - ``ata_client.types``         -- typed views of the ``ata.v1`` messages (camera params, poses,
   guidance overrides and reports, backend info, decoded observations).
 - ``ata_client.errors``        -- ``AtaError`` and one subclass per gRPC status code.
@@ -35,6 +37,7 @@ _LAZY: dict[str, str] = {
     "spans_from_token_id": "probe",
     # client
     "AtaClient": "client",
+    "AsyncAtaClient": "aio",
     "Episode": "client",
     "EpisodeStream": "client",
     # backend SDK
@@ -72,6 +75,7 @@ _LAZY: dict[str, str] = {
 
 __all__ = [
     "ActResult",
+    "AsyncAtaClient",
     "AtaClient",
     "AtaError",
     "AttentionProbe",

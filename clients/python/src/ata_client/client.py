@@ -55,8 +55,8 @@ from .types import (
     GuidanceConfig,
     GuidanceOverrides,
     RobotState,
-    observation_to_proto,
 )
+from .wire import act_request_parts, episode_act_bytes, episode_response_act, parse_act_response
 
 __all__ = ["AtaClient", "Episode", "EpisodeStream"]
 
@@ -124,6 +124,12 @@ class AtaClient:
             self._owns_channel = False
         self.channel: grpc.Channel = channel
         self.stub = ata_pb2_grpc.AtaServiceStub(channel)
+        # Act's hot path: the request is encoded by ata_client.wire and the reply read lazily, so
+        # grpc gets and returns bytes (interceptors on a supplied channel see them as bytes too).
+        self._act = channel.unary_unary("/ata.v1.AtaService/Act", request_serializer=None, response_deserializer=None)
+        self._episode = channel.stream_stream(
+            "/ata.v1.AtaService/Episode", request_serializer=None, response_deserializer=None
+        )
 
     # -- plumbing -------------------------------------------------------------------------------
 
@@ -136,7 +142,7 @@ class AtaClient:
         except grpc.RpcError as e:
             raise from_rpc_error(e) from e
 
-    def _act_request(
+    def _act_parts(
         self,
         images: Mapping[str, npt.ArrayLike],
         instruction: str,
@@ -147,23 +153,22 @@ class AtaClient:
         step: int | None,
         overrides: GuidanceOverrides | None,
         encoding: Encoding | Mapping[str, Encoding] | None,
-    ) -> ata_pb2.ActRequest:
-        obs = observation_to_proto(
+    ) -> tuple[list[Any], int]:
+        """The encoded ``ActRequest`` as buffers (see :func:`ata_client.wire.act_request_parts`)."""
+        return act_request_parts(
             images,
             instruction,
             state,
             cameras,
+            episode_id=episode_id,
+            step=step,
+            overrides=overrides,
             encoding=self.encoding if encoding is None else encoding,
             jpeg_quality=self.jpeg_quality,
         )
-        req = ata_pb2.ActRequest(episode_id=episode_id, observation=obs)
-        if step is not None:
-            if int(step) < 0:
-                raise InvalidArgumentError(f"step: must be >= 0, got {step}")
-            req.step = int(step)
-        if overrides is not None:
-            req.overrides.CopyFrom(overrides.to_proto())
-        return req
+
+    def _act_raw(self, request: bytes, timeout: Timeout) -> ActResult:
+        return parse_act_response(self._call(self._act, request, timeout))
 
     # -- calls ----------------------------------------------------------------------------------
 
@@ -203,10 +208,10 @@ class AtaClient:
     ) -> ActResult:
         """Stateless mode: one step with no episode; ``step`` (from 0) drives the guidance schedule,
         which is the server's default plus ``overrides``."""
-        req = self._act_request(
+        parts, _ = self._act_parts(
             images, instruction, state, cameras, episode_id="", step=step, overrides=overrides, encoding=encoding
         )
-        return ActResult.from_proto(self._call(self.stub.Act, req, timeout))
+        return self._act_raw(b"".join(parts), timeout)
 
     def act_in(
         self,
@@ -223,10 +228,10 @@ class AtaClient:
         """One step of the episode ``episode_id`` (see :meth:`Episode.act`)."""
         if not episode_id:
             raise InvalidArgumentError("episode_id: is required (use act(..., step=) for the stateless mode)")
-        req = self._act_request(
+        parts, _ = self._act_parts(
             images, instruction, state, cameras, episode_id=episode_id, step=step, overrides=None, encoding=encoding
         )
-        return ActResult.from_proto(self._call(self.stub.Act, req, timeout))
+        return self._act_raw(b"".join(parts), timeout)
 
     def end_episode(self, episode_id: str, *, timeout: Timeout = DEFAULT) -> EpisodeSummary:
         """Close an episode by id and return its summary."""
@@ -382,7 +387,7 @@ class EpisodeStream:
         self.id: str = ""
         self.guidance: GuidanceConfig | None = None
         self.summary: EpisodeSummary | None = None
-        self._requests: queue.Queue[ata_pb2.EpisodeRequest | None] = queue.Queue()
+        self._requests: queue.Queue[bytes | None] = queue.Queue()
         self._responses: queue.Queue[Any] = queue.Queue()
         self._call: Any = None
         self._reader: threading.Thread | None = None
@@ -392,7 +397,7 @@ class EpisodeStream:
 
     # -- plumbing -------------------------------------------------------------------------------
 
-    def _request_iter(self) -> Iterator[ata_pb2.EpisodeRequest]:
+    def _request_iter(self) -> Iterator[bytes]:
         while True:
             item = self._requests.get()
             if item is None:
@@ -410,7 +415,8 @@ class EpisodeStream:
         finally:
             self._responses.put(_EOF)
 
-    def _next(self, timeout: Timeout, what: str) -> ata_pb2.EpisodeResponse:
+    def _next(self, timeout: Timeout, what: str) -> bytes:
+        """The next encoded ``EpisodeResponse``."""
         if self._failure is not None:
             raise self._failure
         wait = self.step_timeout if isinstance(timeout, _Default) else timeout
@@ -423,7 +429,7 @@ class EpisodeStream:
                 "the stream was cancelled"
             )
             raise self._failure from None
-        if isinstance(item, ata_pb2.EpisodeResponse):
+        if isinstance(item, bytes):
             return item
         self._done = True
         self._requests.put(None)
@@ -446,13 +452,13 @@ class EpisodeStream:
         start = ata_pb2.StartEpisodeRequest()
         if self.overrides is not None:
             start.overrides.CopyFrom(self.overrides.to_proto())
-        self._requests.put(ata_pb2.EpisodeRequest(start=start))
-        self._call = self.client.stub.Episode(
+        self._requests.put(ata_pb2.EpisodeRequest(start=start).SerializeToString())
+        self._call = self.client._episode(
             self._request_iter(), timeout=self.stream_timeout, wait_for_ready=self.client.wait_for_ready
         )
         self._reader = threading.Thread(target=self._read, name="ata-episode-stream", daemon=True)
         self._reader.start()
-        resp = self._next(DEFAULT, "start")
+        resp = ata_pb2.EpisodeResponse.FromString(self._next(DEFAULT, "start"))
         if resp.WhichOneof("kind") != "started":
             self.cancel()
             raise InternalError(f"episode stream: expected `started` first, got `{resp.WhichOneof('kind')}`")
@@ -473,16 +479,18 @@ class EpisodeStream:
         """One control step on the stream (same arguments and result as :meth:`Episode.act`)."""
         if self.summary is not None or self._done:
             raise self._failure or InvalidArgumentError(f"episode stream {self.id}: already ended")
-        req = self.client._act_request(
+        parts, n = self.client._act_parts(
             images, instruction, state, cameras, episode_id="", step=step, overrides=None, encoding=encoding
         )
-        self._requests.put(ata_pb2.EpisodeRequest(act=req))
+        self._requests.put(episode_act_bytes(parts, n))
         self._pending += 1
-        resp = self._next(timeout, "act")
+        raw = self._next(timeout, "act")
         self._pending -= 1
+        act = episode_response_act(raw)
+        if act is not None:
+            return act
+        resp = ata_pb2.EpisodeResponse.FromString(raw)
         kind = resp.WhichOneof("kind")
-        if kind == "act":
-            return ActResult.from_proto(resp.act)
         if kind == "error":
             raise error_for_code(resp.error.code, resp.error.message)
         self.cancel()
@@ -495,11 +503,13 @@ class EpisodeStream:
             return self.summary
         if self._done:
             raise self._failure or InvalidArgumentError(f"episode stream {self.id}: already closed")
-        self._requests.put(ata_pb2.EpisodeRequest(end=ata_pb2.EndEpisodeRequest(episode_id=self.id)))
+        self._requests.put(
+            ata_pb2.EpisodeRequest(end=ata_pb2.EndEpisodeRequest(episode_id=self.id)).SerializeToString()
+        )
         while self._pending > 0:  # answers to acts whose wait was interrupted come first
             self._next(timeout, "an earlier act")
             self._pending -= 1
-        resp = self._next(timeout, "end")
+        resp = ata_pb2.EpisodeResponse.FromString(self._next(timeout, "end"))
         self._requests.put(None)  # half-close
         kind = resp.WhichOneof("kind")
         if kind != "ended":

@@ -16,7 +16,7 @@ import numpy.typing as npt
 from .errors import InvalidArgumentError
 from .proto import types_pb2
 
-__all__ = ["Encoding", "check_rgb", "decode_image", "encode_image"]
+__all__ = ["Encoding", "check_rgb", "decode_image", "encode_image", "encoded_data", "encoding_number"]
 
 #: How a frame travels: uncompressed RGB8, JPEG (lossy, ~10x smaller) or PNG (lossless).
 Encoding = Literal["raw", "jpeg", "png"]
@@ -41,6 +41,31 @@ def check_rgb(image: npt.ArrayLike, field: str = "image") -> npt.NDArray[np.uint
     return np.ascontiguousarray(arr)
 
 
+def encoding_number(encoding: str, field: str = "image") -> Any:
+    """The ``ata.v1.ImageEncoding`` value of ``"raw"``, ``"jpeg"`` or ``"png"``."""
+    number = _ENCODINGS.get(encoding)
+    if number is None:
+        raise InvalidArgumentError(f"{field}: unknown encoding {encoding!r}: use 'raw', 'jpeg' or 'png'")
+    return number
+
+
+def encoded_data(arr: npt.NDArray[np.uint8], encoding: Encoding, quality: int = 90, field: str = "image") -> bytes:
+    """The bytes of a checked RGB array (:func:`check_rgb`) in ``encoding``."""
+    if encoding == "raw":
+        return arr.tobytes()
+    from PIL import Image as PILImage
+
+    buf = io.BytesIO()
+    pil = PILImage.fromarray(arr)  # uint8 H x W x 3 is inferred as RGB
+    if encoding == "jpeg":
+        if not 1 <= quality <= 100:
+            raise InvalidArgumentError(f"{field}: JPEG quality must be in 1..100, got {quality}")
+        pil.save(buf, format="JPEG", quality=int(quality))
+    else:
+        pil.save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
 def encode_image(
     image: npt.ArrayLike,
     encoding: Encoding = "raw",
@@ -55,23 +80,8 @@ def encode_image(
     """
     arr = check_rgb(image, field)
     h, w = int(arr.shape[0]), int(arr.shape[1])
-    if encoding not in _ENCODINGS:
-        raise InvalidArgumentError(f"{field}: unknown encoding {encoding!r}: use 'raw', 'jpeg' or 'png'")
-    if encoding == "raw":
-        data = arr.tobytes()
-    else:
-        from PIL import Image as PILImage
-
-        buf = io.BytesIO()
-        pil = PILImage.fromarray(arr)  # uint8 H x W x 3 is inferred as RGB
-        if encoding == "jpeg":
-            if not 1 <= quality <= 100:
-                raise InvalidArgumentError(f"{field}: JPEG quality must be in 1..100, got {quality}")
-            pil.save(buf, format="JPEG", quality=int(quality))
-        else:
-            pil.save(buf, format="PNG", compress_level=1)
-        data = buf.getvalue()
-    return types_pb2.Image(encoding=_ENCODINGS[encoding], width=w, height=h, data=data)
+    number = encoding_number(encoding, field)
+    return types_pb2.Image(encoding=number, width=w, height=h, data=encoded_data(arr, encoding, quality, field))
 
 
 def decode_image(
