@@ -9,7 +9,8 @@ cargo fmt --all -- --check
 echo "== cargo clippy"
 cargo clippy --workspace --all-targets --locked -- -D warnings
 echo "== ruff"
-.venv/bin/python -m ruff check clients/python/src clients/python/tests clients/sim
+.venv/bin/python -m ruff check clients/python/src clients/python/tests clients/sim clients/libero
 echo "== mypy"
 (cd clients/python && ../../.venv/bin/python -m mypy src)
 (cd clients/sim && ../../.venv/bin/python -m mypy src)
+(cd clients/libero && ../../.venv/bin/python -m mypy src)  # LIBERO itself lives in .venv-libero: its imports are untyped here

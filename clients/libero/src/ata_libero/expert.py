@@ -1,0 +1,241 @@
+"""Scripted expert on privileged state for LIBERO-Spatial and LIBERO-Object: ``python -m ata_libero.expert``.
+
+    python -m ata_libero.expert --suites libero_spatial,libero_object --tasks 0:10 --inits 0:5
+
+It reads what a policy cannot: object poses and shapes (every geom of the target and of the place
+object, meshes included, as a point cloud in the world frame), and drives the OSC_POSE arm the
+way a VLA would, through ``env.step`` with 7-dim actions (``a[:3] = clip(12 (goal - eef), -1, 1)``,
+1.0 = 5 cm per step; the orientation held at its start; gripper -1 open, +1 closed). The grasp:
+LIBERO-Spatial's bowls by the rim on the side along the fingers' closing axis (world y) with more
+clearance; LIBERO-Object's objects at their centre, a little below their top. The place: the
+target's centre over the place object's (plate, basket), released just above it. Episodes run
+from the official init states, with the wait steps and the paper's limits; success is LIBERO's
+own check. Prints the per-task success table (Markdown) and writes it with ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from .env import LiberoTask, load_task, make_env, reset_to
+
+__all__ = ["ScriptedExpert", "main", "object_points", "run_expert_episode"]
+
+FloatArray = npt.NDArray[np.float64]
+_MESH, _BOX, _CYL, _SPHERE, _CAPSULE, _ELLIPSOID = 7, 6, 5, 2, 3, 4  # mujoco.mjtGeom
+
+
+def _subtree_geoms(model: Any, root: int) -> list[int]:
+    parent = np.asarray(model.body_parentid)
+    inside = {root}
+    for b in range(root + 1, len(parent)):
+        if int(parent[b]) in inside:
+            inside.add(b)
+    body = np.asarray(model.geom_bodyid)
+    return [g for g in range(model.ngeom) if int(body[g]) in inside]
+
+
+def object_points(env: Any, name: str) -> FloatArray:
+    """World-frame points on every geom of object ``name`` (mesh vertices, primitive corners)."""
+    sim = env.sim
+    model, data = sim.model._model, sim.data._data
+    root = sim.model.body_name2id(env.env.objects_dict[name].root_body)
+    pts = []
+    for g in _subtree_geoms(model, root):
+        t, size = int(model.geom_type[g]), np.asarray(model.geom_size[g])
+        if t == _MESH:
+            m = int(model.geom_dataid[g])
+            a, n = int(model.mesh_vertadr[m]), int(model.mesh_vertnum[m])
+            local = np.asarray(model.mesh_vert[a : a + n], dtype=np.float64)
+        elif t == _BOX:
+            local = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * size
+        elif t in (_CYL, _CAPSULE):
+            ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+            hz = size[1] + (size[0] if t == _CAPSULE else 0.0)
+            ring = np.stack([size[0] * np.cos(ang), size[0] * np.sin(ang)], axis=1)
+            local = np.concatenate([np.c_[ring, np.full(16, z)] for z in (-hz, hz)])
+        elif t in (_SPHERE, _ELLIPSOID):
+            r = size if t == _ELLIPSOID else np.full(3, size[0])
+            local = np.concatenate([np.diag(r), -np.diag(r)])
+        else:
+            continue
+        pts.append(np.asarray(data.geom_xpos[g]) + local @ np.asarray(data.geom_xmat[g]).reshape(3, 3).T)
+    if not pts:
+        raise ValueError(f"object {name!r} has no geoms")
+    return np.concatenate(pts)
+
+
+def _quat_to_mat(q: npt.ArrayLike) -> FloatArray:
+    x, y, z, w = np.asarray(q, dtype=np.float64)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _rotvec(r: FloatArray) -> FloatArray:
+    angle = math.acos(max(-1.0, min(1.0, (np.trace(r) - 1) / 2)))
+    if angle < 1e-9:
+        return np.zeros(3)
+    v = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return v * angle / (2 * math.sin(angle))  # type: ignore[no-any-return]
+
+
+class ScriptedExpert:
+    """Pick the task's target (``env.obj_of_interest[0]``) and place it on/in the other."""
+
+    GAIN = 12.0
+
+    def __init__(self, env: Any, obs: dict[str, Any], suite: str) -> None:
+        self.env, self.suite = env, suite
+        self.r0 = _quat_to_mat(obs["robot0_eef_quat"])
+        target, place = env.obj_of_interest[0], env.obj_of_interest[1]
+        tp, pp = object_points(env, target), object_points(env, place)
+        self.t_centre = (tp[:, :2].min(0) + tp[:, :2].max(0)) / 2
+        self.t_top, self.t_bottom = float(tp[:, 2].max()), float(tp[:, 2].min())
+        self.p_centre = (pp[:, :2].min(0) + pp[:, :2].max(0)) / 2
+        self.p_top = float(pp[:, 2].max())
+        if "spatial" in suite:  # a bowl: by the rim, along the fingers' closing axis (world y)
+            radius = float(np.max(np.abs(tp[:, 1] - self.t_centre[1])))
+            others = [object_points(env, n) for n in env.env.objects_dict if n not in (target,)]
+            best, side = -1.0, 1.0
+            for s in (1.0, -1.0):
+                p = self.t_centre + np.array([0.0, s * (radius - 0.012)])
+                clear = min(float(np.min(np.linalg.norm(o[:, :2] - p, axis=1))) for o in others) if others else 1.0
+                if clear > best:
+                    best, side = clear, s
+            self.offset = np.array([0.0, side * (radius - 0.012)])
+            self.grasp_z = self.t_top - 0.02
+        else:  # LIBERO-Object: at the centre, below the top
+            h = self.t_top - self.t_bottom
+            self.offset = np.zeros(2)
+            self.grasp_z = max(self.t_top - min(0.035, 0.5 * h), self.t_bottom + 0.012)
+        self.below = self.grasp_z - self.t_bottom  # how far the object hangs below the grasp point
+
+    def _action(self, obs: dict[str, Any], goal: FloatArray, grip: float) -> list[float]:
+        a = np.zeros(7)
+        a[:3] = np.clip(self.GAIN * (goal - obs["robot0_eef_pos"]), -1.0, 1.0)
+        err = _rotvec(self.r0 @ _quat_to_mat(obs["robot0_eef_quat"]).T)
+        a[3:6] = np.clip(1.6 * err, -1.0, 1.0)
+        a[6] = grip
+        return [float(x) for x in a]
+
+    def plan(self) -> list[tuple[Callable[[dict[str, Any]], FloatArray], float, float, int]]:
+        """Phases: (goal from obs, gripper, tolerance m (0: run the step count), max steps)."""
+        gxy = self.t_centre + self.offset
+        g = np.array([*gxy, self.grasp_z])
+        lift = max(self.p_top, self.t_top) + self.below + 0.10
+        pxy = self.p_centre + self.offset
+        drop = self.p_top + self.below + (0.015 if "spatial" in self.suite else 0.03)
+        return [
+            (lambda o: np.array([*gxy, self.grasp_z + 0.10]), -1.0, 0.012, 60),
+            (lambda o: g, -1.0, 0.006, 40),
+            (lambda o: g, 1.0, 0.0, 12),
+            (lambda o: np.array([*gxy, lift]), 1.0, 0.02, 50),
+            (lambda o: np.array([*pxy, lift]), 1.0, 0.015, 60),
+            (lambda o: np.array([*pxy, drop]), 1.0, 0.008, 40),
+            (lambda o: np.array([*pxy, drop]), -1.0, 0.0, 10),
+            (lambda o: np.array([*pxy, drop + 0.10]), -1.0, 0.0, 40),
+        ]
+
+    def actions(self, obs_fn: Callable[[], dict[str, Any]]) -> Any:
+        """Yield actions until the plan ends; ``obs_fn`` returns the latest observation."""
+        for goal_fn, grip, tol, limit in self.plan():
+            for _ in range(limit):
+                o = obs_fn()
+                goal = goal_fn(o)
+                if tol > 0 and float(np.linalg.norm(goal - o["robot0_eef_pos"])) < tol:
+                    break
+                yield self._action(o, goal, grip)
+
+
+def run_expert_episode(env: Any, task: LiberoTask, init: int, record: bool = False) -> dict[str, Any]:
+    """One expert episode; with ``record``, the observations and actions (for the demo collector)."""
+    t0 = time.monotonic()
+    obs = reset_to(env, task, init)
+    latest = {"obs": obs}
+    expert = ScriptedExpert(env, obs, task.suite)
+    steps, success = 0, False
+    frames: list[dict[str, Any]] = []
+    for a in expert.actions(lambda: latest["obs"]):
+        if record:
+            frames.append({"obs": latest["obs"], "action": a})
+        latest["obs"], _, _, _ = env.step(a)
+        steps += 1
+        if env.check_success():
+            success = True
+            break
+        if steps >= task.max_steps:
+            break
+    return {"suite": task.suite, "task_id": task.task_id, "init": init, "success": success, "steps": steps,
+            "wall_s": time.monotonic() - t0, "frames": frames}
+
+
+def _range(spec: str) -> list[int]:
+    out: list[int] = []
+    for part in spec.split(","):
+        if ":" in part:
+            a, b = (int(x) for x in part.split(":"))
+            out += range(a, b)
+        elif part.strip():
+            out.append(int(part))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Expert success per task (see the module doc)."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suites", default="libero_spatial,libero_object")
+    ap.add_argument("--tasks", default="0:10")
+    ap.add_argument("--inits", default="0:5")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    from ata_sim.report import wilson
+
+    rows: list[dict[str, Any]] = []
+    t_all = time.monotonic()
+    for suite in (s.strip() for s in args.suites.split(",") if s.strip()):
+        for tid in _range(args.tasks):
+            task = load_task(suite, tid)
+            env = make_env(task, render=False)
+            for init in _range(args.inits):
+                r = run_expert_episode(env, task, init)
+                r.pop("frames")
+                rows.append({**r, "language": task.language})
+                print(f"{suite} task {tid} init {init}: {'ok' if r['success'] else 'FAIL'} "
+                      f"({r['steps']} steps, {r['wall_s']:.1f} s)", file=sys.stderr, flush=True)
+            env.close()
+    lines = ["| suite | task | language | success | [95 %] | mean steps (ok) |", "|" + "---|" * 6]
+    for suite in dict.fromkeys(r["suite"] for r in rows):
+        tot = [r for r in rows if r["suite"] == suite]
+        for tid in dict.fromkeys(r["task_id"] for r in tot):
+            rs = [r for r in tot if r["task_id"] == tid]
+            k = sum(r["success"] for r in rs)
+            lo, hi = wilson(k, len(rs))
+            st = [r["steps"] for r in rs if r["success"]]
+            lines.append(f"| {suite} | {tid} | {rs[0]['language']} | {k}/{len(rs)} | "
+                         f"[{100 * lo:.0f}, {100 * hi:.0f}] | {np.mean(st) if st else float('nan'):.0f} |")
+        k = sum(r["success"] for r in tot)
+        lo, hi = wilson(k, len(tot))
+        lines.append(f"| **{suite}** | all | | **{k}/{len(tot)} ({100 * k / len(tot):.0f} %)** | "
+                     f"[{100 * lo:.0f}, {100 * hi:.0f}] | |")
+    table = "\n".join(lines) + f"\n\nInits {args.inits}; wall time {time.monotonic() - t_all:.0f} s.\n"
+    print(table)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "expert.md").write_text(table)
+        (args.out / "expert.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
