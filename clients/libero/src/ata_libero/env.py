@@ -42,6 +42,7 @@ __all__ = [
     "load_task",
     "make_env",
     "model_frame",
+    "parse_range",
     "quat2axisangle",
     "resize",
     "state_vector",
@@ -66,6 +67,18 @@ def base_suite(suite: str) -> str:
         if suite == name or suite.startswith(name + "_"):
             return name
     raise ValueError(f"suite {suite!r}: not a LIBERO suite or a LIBERO-PRO variant of one ({', '.join(MAX_STEPS)})")
+
+
+def parse_range(spec: str) -> list[int]:
+    """``"0:10"`` -> 0..9, ``"0,3,5"`` -> [0, 3, 5] (parts may be mixed: ``"0:3,7"``)."""
+    out: list[int] = []
+    for part in spec.split(","):
+        if ":" in part:
+            a, b = (int(x) for x in part.split(":"))
+            out += range(a, b)
+        elif part.strip():
+            out.append(int(part))
+    return out
 
 
 def suite_names() -> list[str]:

@@ -48,12 +48,14 @@ import numpy.typing as npt
 
 from .env import (
     CAMERAS,
+    CameraModel,
     LiberoTask,
     base_suite,
     camera_model,
     load_task,
     make_env,
     model_frame,
+    parse_range,
     reset_to,
     resize,
     state_vector,
@@ -124,6 +126,8 @@ def start_server(ata_bin: Path, backend: str, log: Path, extra: list[str] | None
         raise FileNotFoundError(f"--ata-bin: {ata_bin} not found (build it: cargo build -p ata)")
     cmd = [str(ata_bin), "serve", "--backend", backend, "--listen", "127.0.0.1:0", "--metrics-listen", "off",
            "--view-listen", "127.0.0.1:0", "--guide-cameras", "agentview", *(extra or [])]
+    if "--preset" not in cmd:  # each gRPC episode's overrides name its preset
+        cmd += ["--preset", "none"]
     if openpi:
         cmd += ["--openpi-listen", "127.0.0.1:0", "--openpi-preset", "libero"]
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -145,6 +149,21 @@ def start_server(ata_bin: Path, backend: str, log: Path, extra: list[str] | None
             if m:
                 found[k] = m.group(1)
     return Server(proc, found["grpc"], found["view"], found.get("openpi", ""))
+
+
+def openpi_server_args(overrides: dict[str, Any], cam: CameraModel, config: Path) -> list[str]:
+    """``ata serve`` arguments giving the openpi port ``overrides`` as its guidance and ``cam`` as the
+    ``agentview`` calibration (openpi observations carry none): flags plus a TOML written to ``config``."""
+    c2w = ", ".join(f"{v:.9g}" for v in cam.camera_to_world.reshape(-1))
+    config.write_text(
+        f'[guidance]\nblur = "{overrides.get("blur", "never")}"\nfail_mode = "open"\n\n'
+        f"[openpi.camera_params.agentview]\nfx = {cam.fx!r}\nfy = {cam.fy!r}\ncx = {cam.cx!r}\ncy = {cam.cy!r}\n"
+        f'camera_to_world = [{c2w}]\nimage_transform = "{cam.image_transform}"\n')
+    args = ["--config", str(config), "--preset", str(overrides["preset"])]
+    for key, flag in (("attention_freq", "--attention-freq"), ("layer", "--layer"), ("action_step", "--action-step")):
+        if key in overrides:
+            args.append(f"{flag}={overrides[key]}")
+    return args
 
 
 def _view_png(view: str, episode: str, camera: str, kind: str) -> npt.NDArray[np.uint8] | None:
@@ -234,10 +253,11 @@ class OpenpiPolicy:
                                  "observation/wrist_image": o["images"]["wrist"],
                                  "observation/state": o["state"], "prompt": instruction})
         rep = res.get("ata", {})
-        applied = sorted(str(k).removesuffix("_applied") for k, v in rep.items()
-                         if str(k).endswith("_applied") and v is True)
+        strategies = rep.get("strategies", [])
+        applied = sorted({str(r.get("strategy")) for r in strategies if r.get("outcome") == "applied"})
+        failed = sum(1 for r in strategies if r.get("outcome") == "failed_open")
         return np.asarray(res["actions"], dtype=np.float32), {"step": rep.get("step", -1), "applied": applied,
-                                                              "failed_open": 0}
+                                                              "failed_open": failed}
 
     def close(self) -> None:
         """Close the connection (the episode ends with it)."""
@@ -314,23 +334,14 @@ def picture(frames: list[dict[str, Any]], scale: int = 2) -> npt.NDArray[np.uint
     return np.kron(np.concatenate(rows), np.ones((scale, scale, 1), np.uint8)) if scale > 1 else np.concatenate(rows)
 
 
-def _range(spec: str) -> list[int]:
-    out: list[int] = []
-    for part in spec.split(","):
-        if ":" in part:
-            a, b = (int(x) for x in part.split(":"))
-            out += list(range(a, b))
-        elif part.strip():
-            out.append(int(part))
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     """The controller's command line (see the module doc)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--server", help="address of a running ata serve (gRPC)")
     ap.add_argument("--view", default="", help="with --server: its live view address (for pictures)")
     ap.add_argument("--openpi", default="", help="HOST:PORT of ata's openpi port (openpi's client instead of gRPC)")
+    ap.add_argument("--via", default="grpc", choices=("grpc", "openpi"),
+                    help="openpi: start ata serve per episode with the arm as its guidance and drive its openpi port")
     ap.add_argument("--backend", default="mock", help="the started server's --backend (mock, grpc://..., onnx:...)")
     ap.add_argument("--serve-arg", action="append", default=[], help="extra argument of the started ata serve")
     ap.add_argument("--ata-bin", type=Path, default=Path(os.environ.get("ATA_BIN", REPO / "target" / "debug" / "ata")))
@@ -366,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--openpi: the guidance of ata's openpi port is the server's; run one arm (named for the table)")
     t_start = time.monotonic()
     server = None
-    if args.server is None and not args.openpi:
+    if args.server is None and not args.openpi and args.via == "grpc":
         extra = list(args.serve_arg)
         server = start_server(args.ata_bin, args.backend, out / "serve.log", extra)
         print(f"started ata serve --backend {args.backend} on {server.grpc} (live view {server.view})", file=sys.stderr)
@@ -386,7 +397,8 @@ def main(argv: list[str] | None = None) -> int:
             backend = f"{info.name} ({info.num_layers} layers)"
             if "agentview" not in sizes:
                 raise SystemExit(f"the backend has no camera 'agentview' (it has {info.camera_names})")
-        jobs = [(s, t, i, a) for s in suites for t in _range(args.tasks) for i in _range(args.inits) for a in arms]
+        tasks, inits = parse_range(args.tasks), parse_range(args.inits)
+        jobs = [(s, t, i, a) for s in suites for t in tasks for i in inits for a in arms]
         print(f"{len(jobs)} episodes: suites {suites}, tasks {args.tasks}, inits {args.inits}, arms {arms}, "
               f"backend {backend}, exec {exec_n}", file=sys.stderr)
         bar = Progress(len(jobs))
@@ -401,10 +413,21 @@ def main(argv: list[str] | None = None) -> int:
                 envs[(suite, tid)] = (task, make_env(task, args.resolution, fast_render=args.fast_render))
             task, env = envs[(suite, tid)]
             seed = tid * 1000 + init
-            pol = OpenpiPolicy(args.openpi) if args.openpi else GrpcPolicy(
-                client, arm_overrides(arm, presets[suite], seed, args.random_blur_p, args.layer))
+            ov = arm_overrides(arm, presets[suite], seed, args.random_blur_p, args.layer)
             need = max(0, args.pictures - len(kept.get((suite, arm), [])))
-            res = run_episode(env, task, init, pol, sizes, exec_n, gripper, args.max_steps, view, need)
+            if args.via == "openpi":  # one server per episode: the arm is its guidance
+                reset_to(env, task, init, wait_steps=0)
+                cam = camera_model(env, "agentview", *sizes["agentview"], "flip_h")
+                srv = start_server(args.ata_bin, args.backend, out / "serve.log",
+                                   [*args.serve_arg, *openpi_server_args(ov, cam, out / "openpi.toml")], openpi=True)
+                try:
+                    res = run_episode(env, task, init, OpenpiPolicy(srv.openpi), sizes, exec_n, gripper,
+                                      args.max_steps, srv.view, need)
+                finally:
+                    srv.stop()
+            else:
+                pol = OpenpiPolicy(args.openpi) if args.openpi else GrpcPolicy(client, ov)
+                res = run_episode(env, task, init, pol, sizes, exec_n, gripper, args.max_steps, view, need)
             res["arm"], res["seed"] = arm, seed
             kept.setdefault((suite, arm), []).extend(res.pop("frames"))
             results.append(res)

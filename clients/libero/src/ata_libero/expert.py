@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from .env import LiberoTask, load_task, make_env, reset_to
+from .env import LiberoTask, load_task, make_env, parse_range, reset_to
 
 __all__ = ["ScriptedExpert", "main", "object_points", "run_expert_episode"]
 
@@ -180,17 +180,6 @@ def run_expert_episode(env: Any, task: LiberoTask, init: int, record: bool = Fal
             "wall_s": time.monotonic() - t0, "frames": frames}
 
 
-def _range(spec: str) -> list[int]:
-    out: list[int] = []
-    for part in spec.split(","):
-        if ":" in part:
-            a, b = (int(x) for x in part.split(":"))
-            out += range(a, b)
-        elif part.strip():
-            out.append(int(part))
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     """Expert success per task (see the module doc)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -204,10 +193,10 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     t_all = time.monotonic()
     for suite in (s.strip() for s in args.suites.split(",") if s.strip()):
-        for tid in _range(args.tasks):
+        for tid in parse_range(args.tasks):
             task = load_task(suite, tid)
             env = make_env(task, render=False)
-            for init in _range(args.inits):
+            for init in parse_range(args.inits):
                 r = run_expert_episode(env, task, init)
                 r.pop("frames")
                 rows.append({**r, "language": task.language})
