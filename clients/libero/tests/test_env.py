@@ -48,3 +48,16 @@ def test_flip_h_is_a_left_right_mirror() -> None:
     cam = CameraModel(100.0, 100.0, 63.5, 63.5, 128, 128, np.eye(4), "flip_h")
     u, v, z = cam.project([0.1, 0.2, 1.0])
     assert (u, v, z) == pytest.approx((127 - (10 + 63.5), 20 + 63.5, 1.0))
+
+
+def test_libero_pro_suites_expand() -> None:
+    from ata_libero.env import expand_suites
+
+    pro = expand_suites("pro:libero_spatial")
+    assert pro[:4] == ["libero_spatial_swap", "libero_spatial_object", "libero_spatial_lan", "libero_spatial_task"]
+    assert "libero_spatial_with_mug" in pro and "libero_spatial_with_red_box" in pro
+    assert expand_suites("libero_object,libero_object_with_*_stick") == [
+        "libero_object", "libero_object_with_blue_stick", "libero_object_with_diffpos_stick",
+        "libero_object_with_red_stick"]
+    with pytest.raises(ValueError):
+        expand_suites("libero_nothing")

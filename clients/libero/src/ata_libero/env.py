@@ -39,6 +39,7 @@ __all__ = [
     "LiberoTask",
     "base_suite",
     "camera_model",
+    "expand_suites",
     "load_task",
     "make_env",
     "model_frame",
@@ -78,6 +79,33 @@ def parse_range(spec: str) -> list[int]:
             out += range(a, b)
         elif part.strip():
             out.append(int(part))
+    return out
+
+
+#: LIBERO-PRO's perturbation suites of a base suite (``{base}`` is e.g. ``libero_spatial``): new
+#: object positions / swapped layouts, new objects, paraphrased language, new tasks, and the added
+#: distractors (the paper's unseen-distractor setting comes closest to ``_with_*``).
+PRO_PATTERNS = {"positions": "{base}_swap", "objects": "{base}_object", "language": "{base}_lan",
+                "task": "{base}_task", "distractors": "{base}_with_*"}
+
+
+def expand_suites(spec: str) -> list[str]:
+    """A comma list of suite names, shell patterns (``libero_spatial_with_*``) or ``pro:BASE``
+    (every :data:`PRO_PATTERNS` suite of ``BASE``, e.g. ``pro:libero_object``), in order."""
+    import fnmatch
+
+    known = suite_names()
+    out: list[str] = []
+    for part in (p.strip() for p in spec.split(",") if p.strip()):
+        if part.startswith("pro:"):
+            pats = [p.format(base=part[4:]) for p in PRO_PATTERNS.values()]
+        else:
+            pats = [part]
+        for pat in pats:
+            hit = [n for n in known if fnmatch.fnmatchcase(n, pat)]
+            if not hit:
+                raise ValueError(f"suite {pat!r}: no such suite; known: {', '.join(known)}")
+            out += [n for n in hit if n not in out]
     return out
 
 

@@ -52,6 +52,7 @@ from .env import (
     LiberoTask,
     base_suite,
     camera_model,
+    expand_suites,
     load_task,
     make_env,
     model_frame,
@@ -347,7 +348,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ata-bin", type=Path, default=Path(os.environ.get("ATA_BIN", REPO / "target" / "debug" / "ata")))
     ap.add_argument("--family", default="openvla", help="preset family: openvla or pi0fast")
     ap.add_argument("--layer", type=int, default=None, help="replace the preset's L (a backend with fewer layers)")
-    ap.add_argument("--suites", default="libero_spatial")
+    ap.add_argument("--suites", default="libero_spatial",
+                    help="comma list: names, patterns (libero_spatial_with_*) or pro:BASE (LIBERO-PRO variants)")
     ap.add_argument("--tasks", default="0:10", help="task ids, e.g. 0:10 or 0,3,5")
     ap.add_argument("--inits", default="0:5", help="init-state indices, e.g. 0:50")
     ap.add_argument("--arms", default="baseline,ata", help=f"comma list from {','.join(ARMS)}")
@@ -365,7 +367,10 @@ def main(argv: list[str] | None = None) -> int:
     from PIL import Image
 
     arms = [a.strip() for a in args.arms.split(",") if a.strip()]
-    suites = [s.strip() for s in args.suites.split(",") if s.strip()]
+    try:
+        suites = expand_suites(args.suites)
+    except ValueError as err:
+        ap.error(str(err))
     exec_n = args.exec or (1 if args.family == "openvla" else 5)
     gripper = args.gripper or ("openvla" if args.family == "openvla" else "raw")
     for a in arms:

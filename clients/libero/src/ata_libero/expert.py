@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from .env import LiberoTask, load_task, make_env, parse_range, reset_to
+from .env import LiberoTask, expand_suites, load_task, make_env, parse_range, reset_to
 
 __all__ = ["ScriptedExpert", "main", "object_points", "run_expert_episode"]
 
@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
 
     rows: list[dict[str, Any]] = []
     t_all = time.monotonic()
-    for suite in (s.strip() for s in args.suites.split(",") if s.strip()):
+    for suite in expand_suites(args.suites):
         for tid in parse_range(args.tasks):
             task = load_task(suite, tid)
             env = make_env(task, render=False)
