@@ -1,13 +1,14 @@
 //! Noise-robust companion of the criterion bench for a shared machine: per case, the minimum
 //! and the median over many batches of the time per call (the minimum is what the code costs
-//! when nothing else runs on the core). `cargo bench -p ata-guidance --bench guidance_min`.
+//! when nothing else runs on the core). `cargo bench -p ata-guidance --bench guidance_min`;
+//! `ATA_KERNEL_PATH=avx512|avx2|baseline` picks the kernels (default: the best this CPU runs).
 
 use std::hint::black_box;
 use std::time::Instant;
 
 use ata_guidance::{
     ActionCone, AttentionGrid, AttentionMasker, CameraPose, DEFAULT_BACKGROUND, EefPose,
-    ImageTransform, Intrinsics, Orientation, PinholeCamera, RgbFrame, action_guide,
+    ImageTransform, Intrinsics, KernelPath, Orientation, PinholeCamera, RgbFrame, action_guide,
     action_guide_into,
 };
 
@@ -33,6 +34,11 @@ fn time(f: &mut dyn FnMut(), batches: usize, per_batch: usize) -> (f64, f64) {
 }
 
 fn main() {
+    if let Ok(name) = std::env::var("ATA_KERNEL_PATH") {
+        let path = KernelPath::from_name(&name).unwrap_or_else(|e| panic!("ATA_KERNEL_PATH: {e}"));
+        KernelPath::set_current(path).expect("supported");
+    }
+    println!("kernel path {}", KernelPath::current());
     let batches: usize =
         std::env::var("ATA_BENCH_BATCHES").ok().and_then(|v| v.parse().ok()).unwrap_or(400);
     let filter = std::env::args().skip(1).find(|a| !a.starts_with('-')).unwrap_or_default();

@@ -1,5 +1,6 @@
 use nalgebra::Vector3;
 
+use crate::KernelPath;
 use crate::error::require_finite;
 use crate::frame::check_size;
 use crate::kernels;
@@ -127,7 +128,8 @@ pub fn action_mask(
         Ok(p) => p,
         Err(reason) => return Ok(MaskOutcome::NotApplicable(reason)),
     };
-    Ok(MaskOutcome::Applied(cone_mask(&projection, cone.alpha_deg, width, height)))
+    let path = KernelPath::current();
+    Ok(MaskOutcome::Applied(cone_mask(path, &projection, cone.alpha_deg, width, height)))
 }
 
 /// Action guidance in one pass, the fast path: blends `frame` row by row as the cone is
@@ -146,7 +148,7 @@ pub fn action_guide(
         Ok(p) => p,
         Err(reason) => return Ok(GuideOutcome::NotApplicable(reason)),
     };
-    let rows = ConeRows::new(&projection, cone.alpha_deg, width, height, bg);
+    let rows = ConeRows::new(KernelPath::current(), &projection, cone.alpha_deg, width, height, bg);
     let mut scratch = vec![0u8; width as usize * 3];
     for (r, px) in frame.as_bytes_mut().chunks_exact_mut(width as usize * 3).enumerate() {
         scratch.copy_from_slice(px);
@@ -176,7 +178,7 @@ pub fn action_guide_into(
         }
     };
     out.resize(frame.as_bytes().len(), 0);
-    let rows = ConeRows::new(&projection, cone.alpha_deg, width, height, bg);
+    let rows = ConeRows::new(KernelPath::current(), &projection, cone.alpha_deg, width, height, bg);
     let n3 = width as usize * 3;
     for (r, (dst, src)) in
         out.chunks_exact_mut(n3).zip(frame.as_bytes().chunks_exact(n3)).enumerate()
@@ -201,8 +203,15 @@ struct ConeRows {
 }
 
 impl ConeRows {
-    fn new(p: &ConeProjection, alpha_deg: f64, width: u32, height: u32, bg: [u8; 3]) -> Self {
-        let raster = ConeRaster::new(p, alpha_deg, width);
+    fn new(
+        path: KernelPath,
+        p: &ConeProjection,
+        alpha_deg: f64,
+        width: u32,
+        height: u32,
+        bg: [u8; 3],
+    ) -> Self {
+        let raster = ConeRaster::new(path, p, alpha_deg, width);
         let half_cos = (alpha_deg.to_radians() / 2.0).cos();
         let (du, dv) = raster.direction;
         let cone_spans = ConeSpans::new(p, alpha_deg, width);
@@ -235,7 +244,7 @@ impl ConeRows {
             if lo < hi {
                 let (d, s) = (&mut dst[3 * lo..3 * hi], &src[3 * lo..3 * hi]);
                 let (dxs, bg) = (&self.raster.dxs[lo..hi], &self.bg96);
-                kernels::cone_blend(d, s, dxs, dy, &self.weights, bg);
+                kernels::cone_blend(self.raster.path, d, s, dxs, dy, &self.weights, bg);
             }
         };
         if self.inner_is_cone {
@@ -334,6 +343,7 @@ fn span_rows(out: &mut [(u32, u32)], planes: &[(f64, f64, f64); 2], base: (f64, 
 /// Rasterises the soft cone. Offsets from the base are computed in f64, the per-pixel work in
 /// f32 so it vectorises.
 struct ConeRaster {
+    path: KernelPath,
     dxs: Vec<f32>,
     base_row: f64,
     direction: (f32, f32),
@@ -342,10 +352,11 @@ struct ConeRaster {
 }
 
 impl ConeRaster {
-    fn new(p: &ConeProjection, alpha_deg: f64, width: u32) -> Self {
+    fn new(path: KernelPath, p: &ConeProjection, alpha_deg: f64, width: u32) -> Self {
         let half_cos = (alpha_deg.to_radians() / 2.0).cos();
         let dn = p.direction.0.hypot(p.direction.1);
         Self {
+            path,
             dxs: (0..width).map(|c| (f64::from(c) - p.base.0) as f32).collect(),
             base_row: p.base.1,
             direction: ((p.direction.0 / dn) as f32, (p.direction.1 / dn) as f32),
@@ -358,6 +369,7 @@ impl ConeRaster {
     fn fill_row(&self, row: usize, out: &mut [f32]) {
         let dy = (row as f64 - self.base_row) as f32;
         kernels::cone_row(
+            self.path,
             out,
             &self.dxs,
             dy,
@@ -369,8 +381,14 @@ impl ConeRaster {
     }
 }
 
-fn cone_mask(p: &ConeProjection, alpha_deg: f64, width: u32, height: u32) -> Mask {
-    let raster = ConeRaster::new(p, alpha_deg, width);
+fn cone_mask(
+    path: KernelPath,
+    p: &ConeProjection,
+    alpha_deg: f64,
+    width: u32,
+    height: u32,
+) -> Mask {
+    let raster = ConeRaster::new(path, p, alpha_deg, width);
     let w = width as usize;
     let mut values = vec![0.0f32; w * height as usize];
     for (r, row) in values.chunks_exact_mut(w).enumerate() {
@@ -512,7 +530,8 @@ mod tests {
             // Directions at multiples of 45° mirror integer pixel offsets onto integer offsets.
             let angle = f64::from(octant) * std::f64::consts::FRAC_PI_4;
             let direction = (angle.cos() * 20.0, angle.sin() * 20.0);
-            let m = cone_mask(&ConeProjection { base: (32.0, 24.0), direction }, alpha, 64, 48);
+            let p = ConeProjection { base: (32.0, 24.0), direction };
+            let m = cone_mask(KernelPath::current(), &p, alpha, 64, 48);
             let (ux, uy) = (angle.cos(), angle.sin());
             for r in 0..48i32 {
                 for c in 0..64i32 {

@@ -36,8 +36,14 @@ fn exact_guided(
     out
 }
 
-fn guided(p: &ConeProjection, alpha_deg: f64, frame: &RgbFrame, bg: [u8; 3]) -> Vec<u8> {
-    let rows = ConeRows::new(p, alpha_deg, frame.width(), frame.height(), bg);
+fn guided(
+    path: KernelPath,
+    p: &ConeProjection,
+    alpha_deg: f64,
+    frame: &RgbFrame,
+    bg: [u8; 3],
+) -> Vec<u8> {
+    let rows = ConeRows::new(path, p, alpha_deg, frame.width(), frame.height(), bg);
     let n3 = frame.width() as usize * 3;
     let mut out = vec![0u8; frame.as_bytes().len()];
     for (r, (d, s)) in out.chunks_exact_mut(n3).zip(frame.as_bytes().chunks_exact(n3)).enumerate() {
@@ -61,7 +67,8 @@ fn fused_cone_is_the_rounded_exact_blend() {
     let alphas =
         [10.0, 30.0, 60.0, 90.0, 120.0, 150.0, 179.0, 180.0, 181.0, 200.0, 270.0, 359.0, 360.0];
     let mut filled_somewhere = false;
-    for case in 0..160 {
+    let mut worst = 0f64;
+    for case in 0..400 {
         let w = 1 + (rng.next() * 90.0) as u32;
         let h = 1 + (rng.next() * 40.0) as u32;
         let alpha = alphas[case % alphas.len()];
@@ -84,13 +91,17 @@ fn fused_cone_is_the_rounded_exact_blend() {
         let bg = [(rng.next() * 256.0) as u8, 128, (rng.next() * 256.0) as u8];
         let data: Vec<u8> = (0..w * h * 3).map(|_| (rng.next() * 256.0) as u8).collect();
         let frame = RgbFrame::new(w, h, data).unwrap();
-        let got = guided(&p, alpha, &frame, bg);
         let exact = exact_guided(&p, alpha, w, h, frame.as_bytes(), bg);
-        for (i, (&g, &e)) in got.iter().zip(&exact).enumerate() {
-            assert!(
-                (f64::from(g) - e).abs() <= 0.5 + 0.05,
-                "case {case} {w}x{h} alpha {alpha} {p:?} channel {i}: {g} vs exact {e}"
-            );
+        for path in KernelPath::supported() {
+            let got = guided(path, &p, alpha, &frame, bg);
+            for (i, (&g, &e)) in got.iter().zip(&exact).enumerate() {
+                let err = (f64::from(g) - e).abs();
+                worst = worst.max((err - 0.5).max(0.0));
+                assert!(
+                    err <= 0.5 + 0.03,
+                    "{path}: case {case} {w}x{h} alpha {alpha} {p:?} channel {i}: {g} vs exact {e}"
+                );
+            }
         }
         let spans = ConeSpans::new(&p, alpha, w);
         let mut rows = vec![(0, 0); h as usize];
@@ -99,6 +110,10 @@ fn fused_cone_is_the_rounded_exact_blend() {
             rows.iter().any(|&(a, b)| if spans.inner_is_cone { a > 0 || b < w } else { a < b });
     }
     assert!(filled_somewhere, "the spans never skipped a column: the test would not cover them");
+    eprintln!(
+        "paths {:?}: worst excess over a rounding 0.5: {worst:.4}",
+        KernelPath::supported().collect::<Vec<_>>()
+    );
 }
 
 #[test]

@@ -2,7 +2,7 @@ use ndarray::ArrayViewD;
 
 use crate::frame::check_size;
 use crate::kernels;
-use crate::{GuidanceError, GuideOutcome, Mask, MaskOutcome, NotApplicable, RgbFrame};
+use crate::{GuidanceError, GuideOutcome, KernelPath, Mask, MaskOutcome, NotApplicable, RgbFrame};
 
 /// Below this population standard deviation a grid counts as constant.
 const MIN_STD: f64 = 1e-12;
@@ -118,6 +118,10 @@ impl AttentionGrid {
     /// `sigmoid((x - mean) / std)` per cell, with the population standard deviation, or why not
     /// when the grid is constant.
     pub fn normalized(&self) -> Result<Vec<f32>, NotApplicable> {
+        self.normalized_on(KernelPath::current())
+    }
+
+    fn normalized_on(&self, path: KernelPath) -> Result<Vec<f32>, NotApplicable> {
         let n = self.values.len() as f64;
         let mean = sum8(self.values.iter().copied()) / n;
         let var = sum8(self.values.iter().map(|v| (v - mean) * (v - mean))) / n;
@@ -128,7 +132,7 @@ impl AttentionGrid {
         let inv_std = 1.0 / std;
         let z: Vec<f32> = self.values.iter().map(|v| ((v - mean) * inv_std) as f32).collect();
         let mut out = vec![0.0; z.len()];
-        kernels::sigmoid(&mut out, &z);
+        kernels::sigmoid(path, &mut out, &z);
         Ok(out)
     }
 }
@@ -227,13 +231,29 @@ pub struct AttentionMasker {
     scratch: Vec<u8>,
     /// Where each channel slot of the fused rows takes its weight from.
     slots: SlotMap,
+    /// The kernels this masker runs on.
+    path: KernelPath,
     /// The fused rows use the AVX-512 unpack order ([`kernels::slot_channel`]).
     unpacked: bool,
 }
 
 impl AttentionMasker {
-    /// A builder with empty scratch buffers.
+    /// A builder with empty scratch buffers, on the kernels of [`KernelPath::current`].
     pub fn new() -> Self {
+        Self::on(KernelPath::current())
+    }
+
+    /// A builder on the kernels of `path`, if this CPU can run them.
+    pub fn with_kernel_path(path: KernelPath) -> Result<Self, GuidanceError> {
+        Ok(Self::on(path.require_supported()?))
+    }
+
+    /// The kernels this builder runs on.
+    pub fn kernel_path(&self) -> KernelPath {
+        self.path
+    }
+
+    fn on(path: KernelPath) -> Self {
         Self {
             key: (0, 0, 0, 0),
             col_taps: Default::default(),
@@ -245,7 +265,8 @@ impl AttentionMasker {
             bg_key: ([0; 3], 0),
             scratch: Vec::new(),
             slots: SlotMap::default(),
-            unpacked: kernels::unpack_layout(),
+            path,
+            unpacked: path == KernelPath::Avx512,
         }
     }
 
@@ -257,7 +278,7 @@ impl AttentionMasker {
         height: u32,
     ) -> Result<MaskOutcome, GuidanceError> {
         check_size(width, height)?;
-        let cells = match grid.normalized() {
+        let cells = match grid.normalized_on(self.path) {
             Ok(cells) => cells,
             Err(reason) => return Ok(MaskOutcome::NotApplicable(reason)),
         };
@@ -265,7 +286,13 @@ impl AttentionMasker {
         let w = width as usize;
         let mut out = vec![0.0f32; w * height as usize];
         for (m, &(y0, y1, t)) in out.chunks_exact_mut(w).zip(&self.row_taps) {
-            kernels::lerp_row(m, &self.rows[y0 * w..][..w], &self.rows[y1 * w..][..w], t);
+            kernels::lerp_row(
+                self.path,
+                m,
+                &self.rows[y0 * w..][..w],
+                &self.rows[y1 * w..][..w],
+                t,
+            );
         }
         Ok(MaskOutcome::Applied(Mask::from_trusted(width, height, out)))
     }
@@ -329,7 +356,7 @@ impl AttentionMasker {
         height: u32,
         bg: [u8; 3],
     ) -> Result<(), NotApplicable> {
-        let cells = grid.normalized()?;
+        let cells = grid.normalized_on(self.path)?;
         let n3 = width as usize * 3;
         let key = (grid.rows, grid.cols, width, height);
         if self.key != key || self.slots.pixel.len() != n3 {
@@ -340,14 +367,19 @@ impl AttentionMasker {
         let m = &mut self.slots;
         let (i0, i1, t) = &m.taps;
         for (row, row3) in cells.chunks_exact(grid.cols).zip(self.rows3.chunks_exact_mut(n3)) {
-            kernels::lerp_q15_row(&mut m.px[..width as usize], row, i0, i1, t);
-            kernels::spread_slots(row3, &m.px, &m.pixel, &m.first, &m.idx);
+            kernels::lerp_q15_row(self.path, &mut m.px[..width as usize], row, i0, i1, t);
+            kernels::spread_slots(self.path, row3, &m.px, &m.pixel, &m.first, &m.idx);
         }
         let last = grid.rows - 1;
         self.diffs3.resize(self.rows3.len(), 0);
         for (g, d) in self.diffs3.chunks_exact_mut(n3).enumerate() {
             let next = (g + 1).min(last);
-            kernels::diff_i16(d, &self.rows3[next * n3..][..n3], &self.rows3[g * n3..][..n3]);
+            kernels::diff_i16(
+                self.path,
+                d,
+                &self.rows3[next * n3..][..n3],
+                &self.rows3[g * n3..][..n3],
+            );
         }
         if self.bg_key != (bg, width) || self.bg_row.len() != n3 {
             self.bg_row = (0..n3)
@@ -365,7 +397,7 @@ impl AttentionMasker {
         let (y0, _, t) = self.row_taps[r];
         let t15 = (t * 32768.0).min(32767.0) as i16;
         let (a, d) = (&self.rows3[y0 * n3..][..n3], &self.diffs3[y0 * n3..][..n3]);
-        kernels::lerp_blend(dst, src, a, d, t15, &self.bg_row, self.unpacked);
+        kernels::lerp_blend(self.path, dst, src, a, d, t15, &self.bg_row, self.unpacked);
     }
 
     /// Interpolates the normalised grid along rows into `self.rows` (`grid.rows x width`).
@@ -377,7 +409,7 @@ impl AttentionMasker {
         self.rows.resize(grid.rows * w, 0.0);
         let (i0, i1, t) = &self.col_taps;
         for (grid_row, row) in cells.chunks_exact(grid.cols).zip(self.rows.chunks_exact_mut(w)) {
-            kernels::gather_lerp(row, grid_row, i0, i1, t);
+            kernels::gather_lerp(self.path, row, grid_row, i0, i1, t);
         }
     }
 
@@ -451,17 +483,20 @@ mod tests {
             [(16, 16, 224, 224), (8, 8, 640, 480), (16, 16, 7, 5), (3, 5, 31, 17)]
         {
             let g = grid(rows, cols, 7);
-            let cells = g.normalized().unwrap();
-            let expected = torch_bilinear(&cells, cols, rows, w, h);
-            let mask = attention_mask(&g, w as u32, h as u32).unwrap();
-            let mask = mask.mask().unwrap();
-            let worst = mask
-                .values()
-                .iter()
-                .zip(&expected)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0f32, f32::max);
-            assert!(worst < 1e-5, "{rows}x{cols} -> {w}x{h}: max diff {worst}");
+            for path in KernelPath::supported() {
+                let cells = g.normalized_on(path).unwrap();
+                let expected = torch_bilinear(&cells, cols, rows, w, h);
+                let mut masker = AttentionMasker::with_kernel_path(path).unwrap();
+                let mask = masker.mask(&g, w as u32, h as u32).unwrap();
+                let mask = mask.mask().unwrap();
+                let worst = mask
+                    .values()
+                    .iter()
+                    .zip(&expected)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max);
+                assert!(worst < 1e-5, "{path}: {rows}x{cols} -> {w}x{h}: max diff {worst}");
+            }
         }
     }
 
@@ -470,18 +505,24 @@ mod tests {
         for (rows, cols, w, h) in [(16, 16, 224, 224), (8, 8, 64, 48), (7, 9, 37, 23)] {
             let g = grid(rows, cols, 11);
             let data: Vec<u8> = (0..w * h * 3).map(|i| (i * 13 % 256) as u8).collect();
-            let mut fused = RgbFrame::new(w, h, data.clone()).unwrap();
-            let mut masker = AttentionMasker::new();
-            assert_eq!(
-                masker.guide(&g, &mut fused, [128, 100, 90]).unwrap(),
-                GuideOutcome::Applied
-            );
-            let mut separate = RgbFrame::new(w, h, data).unwrap();
-            let mask = masker.mask(&g, w, h).unwrap();
-            crate::blend(&mut separate, mask.mask().unwrap(), [128, 100, 90]).unwrap();
-            let worst =
-                fused.as_bytes().iter().zip(separate.as_bytes()).map(|(a, b)| a.abs_diff(*b)).max();
-            assert!(worst <= Some(1), "{rows}x{cols} -> {w}x{h}: {worst:?}");
+            for path in KernelPath::supported() {
+                let mut fused = RgbFrame::new(w, h, data.clone()).unwrap();
+                let mut masker = AttentionMasker::with_kernel_path(path).unwrap();
+                assert_eq!(
+                    masker.guide(&g, &mut fused, [128, 100, 90]).unwrap(),
+                    GuideOutcome::Applied
+                );
+                let mut separate = RgbFrame::new(w, h, data.clone()).unwrap();
+                let mask = masker.mask(&g, w, h).unwrap();
+                crate::blend(&mut separate, mask.mask().unwrap(), [128, 100, 90]).unwrap();
+                let worst = fused
+                    .as_bytes()
+                    .iter()
+                    .zip(separate.as_bytes())
+                    .map(|(a, b)| a.abs_diff(*b))
+                    .max();
+                assert!(worst <= Some(1), "{path}: {rows}x{cols} -> {w}x{h}: {worst:?}");
+            }
         }
     }
 
@@ -508,26 +549,38 @@ mod tests {
             let bg = [128, 37, 250];
             let data: Vec<u8> = (0..w * h * 3).map(|i| (i * 29 % 256) as u8).collect();
             let src = RgbFrame::new(w as u32, h as u32, data.clone()).unwrap();
-            let mut masker = AttentionMasker::new();
-            let mut out = Vec::new();
-            assert_eq!(masker.guide_into(&g, &src, bg, &mut out).unwrap(), GuideOutcome::Applied);
-            for (i, &got) in out.iter().enumerate() {
-                let m = f64::from(exact_mask[i / 3]);
-                let (o, b) = (f64::from(data[i]), f64::from(bg[i % 3]));
-                let exact = b + m * (o - b);
-                assert!(
-                    (f64::from(got) - exact).abs() <= 0.5 + 0.05,
-                    "{rows}x{cols} -> {w}x{h} channel {i}: {got} vs {exact}"
-                );
+            let mut first: Option<(KernelPath, Vec<u8>)> = None;
+            for path in KernelPath::supported() {
+                let mut masker = AttentionMasker::with_kernel_path(path).unwrap();
+                let mut out = Vec::new();
+                let outcome = masker.guide_into(&g, &src, bg, &mut out).unwrap();
+                assert_eq!(outcome, GuideOutcome::Applied);
+                for (i, &got) in out.iter().enumerate() {
+                    let m = f64::from(exact_mask[i / 3]);
+                    let (o, b) = (f64::from(data[i]), f64::from(bg[i % 3]));
+                    let exact = b + m * (o - b);
+                    assert!(
+                        (f64::from(got) - exact).abs() <= 0.5 + 0.03,
+                        "{path}: {rows}x{cols} -> {w}x{h} channel {i}: {got} vs {exact}"
+                    );
+                }
+                let mut in_place = src.clone();
+                masker.guide(&g, &mut in_place, bg).unwrap();
+                assert!(in_place.as_bytes() == &out[..], "{path}: in place");
+                let layout = !masker.unpacked;
+                let mut other_layout =
+                    AttentionMasker { unpacked: layout, ..AttentionMasker::on(path) };
+                let mut out2 = Vec::new();
+                other_layout.guide_into(&g, &src, bg, &mut out2).unwrap();
+                assert!(out2 == out, "{path}: {rows}x{cols} -> {w}x{h}: layouts disagree");
+                match &first {
+                    None => first = Some((path, out)),
+                    Some((p0, out0)) => assert!(
+                        out0 == &out,
+                        "{path} and {p0} disagree on {rows}x{cols} -> {w}x{h}"
+                    ),
+                }
             }
-            let mut in_place = src.clone();
-            masker.guide(&g, &mut in_place, bg).unwrap();
-            assert_eq!(in_place.as_bytes(), &out[..]);
-            let mut natural =
-                AttentionMasker { unpacked: !masker.unpacked, ..AttentionMasker::new() };
-            let mut out2 = Vec::new();
-            natural.guide_into(&g, &src, bg, &mut out2).unwrap();
-            assert_eq!(out2, out, "{rows}x{cols} -> {w}x{h}: layouts disagree");
         }
         let flat = AttentionGrid::new(2, 2, vec![0.5; 4]).unwrap();
         let src = RgbFrame::filled(5, 4, [9, 8, 7]).unwrap();

@@ -1,4 +1,4 @@
-use crate::{GuidanceError, Mask, RgbFrame, kernels};
+use crate::{GuidanceError, KernelPath, Mask, RgbFrame, kernels};
 
 /// The paper's neutral gray background.
 pub const DEFAULT_BACKGROUND: [u8; 3] = [128, 128, 128];
@@ -8,7 +8,7 @@ pub const DEFAULT_BACKGROUND: [u8; 3] = [128, 128, 128];
 /// rounded value except within 0.03 of a tie, and never more than 1 away.
 pub fn blend(frame: &mut RgbFrame, mask: &Mask, bg: [u8; 3]) -> Result<(), GuidanceError> {
     check_same_size(frame, mask)?;
-    let mut rows = RowBlender::new(frame.width() as usize, bg);
+    let mut rows = RowBlender::new(KernelPath::current(), frame.width() as usize, bg);
     let row_bytes = frame.width() as usize * 3;
     for (px, m) in frame.as_bytes_mut().chunks_exact_mut(row_bytes).zip(mask.rows()) {
         rows.blend_row(px, m);
@@ -33,14 +33,16 @@ pub fn blend_into(
 
 /// Scratch for blending one row at a time from f32 mask rows.
 pub(crate) struct RowBlender {
+    path: KernelPath,
     bg: Vec<i16>,
     weights: Vec<u16>,
     weights3: Vec<u16>,
 }
 
 impl RowBlender {
-    pub(crate) fn new(width: usize, bg: [u8; 3]) -> Self {
+    pub(crate) fn new(path: KernelPath, width: usize, bg: [u8; 3]) -> Self {
         Self {
+            path,
             bg: background_row(width, bg),
             weights: vec![0; width],
             weights3: vec![0; width * 3],
@@ -49,9 +51,9 @@ impl RowBlender {
 
     /// Blends one row of interleaved pixels with its mask row.
     pub(crate) fn blend_row(&mut self, pixels: &mut [u8], mask: &[f32]) {
-        kernels::to_q15(&mut self.weights, mask);
-        kernels::spread3(&mut self.weights3, &self.weights);
-        kernels::blend_channels(pixels, &self.weights3, &self.bg);
+        kernels::to_q15(self.path, &mut self.weights, mask);
+        kernels::spread3(self.path, &mut self.weights3, &self.weights);
+        kernels::blend_channels(self.path, pixels, &self.weights3, &self.bg);
     }
 }
 

@@ -1,7 +1,67 @@
-//! Per-row inner loops, compiled for several x86-64 feature levels and picked at run time
-//! (`multiversion`), so one portable binary still uses AVX2/AVX-512 where the CPU has them.
+//! Per-row inner loops, compiled for each [`KernelPath`] (AVX-512, AVX2, baseline) and called
+//! through the path the caller holds, so one portable binary uses AVX2/AVX-512 where the CPU has
+//! them and the tests run every path the CPU can execute.
 
 use multiversion::multiversion;
+
+use crate::KernelPath;
+
+/// Defines `pub(crate) fn $name(path: KernelPath, args)`: portable code compiled once per path
+/// (the AVX-512 and AVX2 builds as `multiversion` clones, so calling them needs no `unsafe`),
+/// which the compiler vectorises for each. The caller only passes paths the CPU supports.
+macro_rules! per_path {
+    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$doc])*
+        #[allow(clippy::too_many_arguments)]
+        pub(crate) fn $name(path: KernelPath, $($arg: $ty),*) {
+            #[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma"))]
+            fn avx512($($arg: $ty),*) $body
+            #[multiversion(targets("x86_64+avx2+fma"))]
+            fn avx2($($arg: $ty),*) $body
+            fn baseline($($arg: $ty),*) $body
+            match path {
+                KernelPath::Avx512 => avx512($($arg),*),
+                KernelPath::Avx2 => avx2($($arg),*),
+                KernelPath::Baseline => baseline($($arg),*),
+            }
+        }
+    };
+}
+
+/// Defines `pub(crate) fn $name(path: KernelPath, args) -> $ret` for kernels with explicit
+/// SIMD: `avx512` and `avx2` are the expressions run in those clones, `baseline` the portable
+/// one (also each clone's fallback, never reached when the caller holds a supported path).
+macro_rules! explicit_simd {
+    (
+        $(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty {
+            avx512: $avx512:expr, avx2: $avx2:expr, baseline: $baseline:expr $(,)?
+        }
+    ) => {
+        $(#[$doc])*
+        #[allow(clippy::too_many_arguments)]
+        pub(crate) fn $name(path: KernelPath, $($arg: $ty),*) -> $ret {
+            #[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma"))]
+            fn avx512($($arg: $ty),*) -> $ret {
+                multiversion::target::match_target! {
+                    "x86_64+avx512f+avx512bw" => $avx512,
+                    _ => $baseline,
+                }
+            }
+            #[multiversion(targets("x86_64+avx2+fma"))]
+            fn avx2($($arg: $ty),*) -> $ret {
+                multiversion::target::match_target! {
+                    "x86_64+avx2+fma" => $avx2,
+                    _ => $baseline,
+                }
+            }
+            match path {
+                KernelPath::Avx512 => avx512($($arg),*),
+                KernelPath::Avx2 => avx2($($arg),*),
+                KernelPath::Baseline => $baseline,
+            }
+        }
+    };
+}
 
 // Blending runs in 16-bit fixed point, 32 lanes per AVX-512 register: weights are Q15
 // (`m · 32767`), and `bg + m · (o − bg)` is formed as `bg + (((o − bg) << 7) · w) >> 16`, which
@@ -30,55 +90,60 @@ fn blend_q15_channel(o: u8, w: u16, bg: i16) -> u8 {
     (bg + ((y + 32) >> 6)) as u8
 }
 
-/// Q15 weights of a mask row.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn to_q15(out: &mut [u16], mask: &[f32]) {
-    for (o, &m) in out.iter_mut().zip(mask) {
-        *o = q15(m);
+per_path! {
+    /// Q15 weights of a mask row.
+    fn to_q15(out: &mut [u16], mask: &[f32]) {
+        for (o, &m) in out.iter_mut().zip(mask) {
+            *o = q15(m);
+        }
     }
 }
 
-/// `out[3i..3i+3] = w[i]`: spreads per-pixel weights over the three channels.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn spread3(out: &mut [u16], weights: &[u16]) {
-    for (o, &w) in out.chunks_exact_mut(3).zip(weights) {
-        o[0] = w;
-        o[1] = w;
-        o[2] = w;
+per_path! {
+    /// `out[3i..3i+3] = w[i]`: spreads per-pixel weights over the three channels.
+    fn spread3(out: &mut [u16], weights: &[u16]) {
+        for (o, &w) in out.chunks_exact_mut(3).zip(weights) {
+            o[0] = w;
+            o[1] = w;
+            o[2] = w;
+        }
     }
 }
 
-/// `o' = bg + w · (o − bg)` per channel, Q15 weights already spread per channel.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn blend_channels(channels: &mut [u8], weights: &[u16], bg: &[i16]) {
-    let n = channels.len().min(weights.len()).min(bg.len());
-    let (channels, weights, bg) = (&mut channels[..n], &weights[..n], &bg[..n]);
-    for i in 0..n {
-        channels[i] = blend_q15_channel(channels[i], weights[i], bg[i]);
+per_path! {
+    /// `o' = bg + w · (o − bg)` per channel, Q15 weights already spread per channel.
+    fn blend_channels(channels: &mut [u8], weights: &[u16], bg: &[i16]) {
+        let n = channels.len().min(weights.len()).min(bg.len());
+        let (channels, weights, bg) = (&mut channels[..n], &weights[..n], &bg[..n]);
+        for i in 0..n {
+            channels[i] = blend_q15_channel(channels[i], weights[i], bg[i]);
+        }
     }
 }
 
-/// One row of the horizontal bilinear pass: `out[c] = row[i0[c]] + t[c] · (row[i1[c]] −
-/// row[i0[c]])`, indices clamped into the row so the gathers need no bounds checks.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn gather_lerp(out: &mut [f32], row: &[f32], i0: &[u32], i1: &[u32], t: &[f32]) {
-    let Some(last) = row.len().checked_sub(1) else { return };
-    let n = out.len().min(i0.len()).min(i1.len()).min(t.len());
-    let (out, i0, i1, t) = (&mut out[..n], &i0[..n], &i1[..n], &t[..n]);
-    for c in 0..n {
-        let a = row[(i0[c] as usize).min(last)];
-        let b = row[(i1[c] as usize).min(last)];
-        out[c] = a + t[c] * (b - a);
+per_path! {
+    /// One row of the horizontal bilinear pass: `out[c] = row[i0[c]] + t[c] · (row[i1[c]] −
+    /// row[i0[c]])`, indices clamped into the row so the gathers need no bounds checks.
+    fn gather_lerp(out: &mut [f32], row: &[f32], i0: &[u32], i1: &[u32], t: &[f32]) {
+        let Some(last) = row.len().checked_sub(1) else { return };
+        let n = out.len().min(i0.len()).min(i1.len()).min(t.len());
+        let (out, i0, i1, t) = (&mut out[..n], &i0[..n], &i1[..n], &t[..n]);
+        for c in 0..n {
+            let a = row[(i0[c] as usize).min(last)];
+            let b = row[(i1[c] as usize).min(last)];
+            out[c] = a + t[c] * (b - a);
+        }
     }
 }
 
-/// `out = a + t · (b − a)`.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn lerp_row(out: &mut [f32], a: &[f32], b: &[f32], t: f32) {
-    let n = out.len().min(a.len()).min(b.len());
-    let (out, a, b) = (&mut out[..n], &a[..n], &b[..n]);
-    for i in 0..n {
-        out[i] = a[i] + t * (b[i] - a[i]);
+per_path! {
+    /// `out = a + t · (b − a)`.
+    fn lerp_row(out: &mut [f32], a: &[f32], b: &[f32], t: f32) {
+        let n = out.len().min(a.len()).min(b.len());
+        let (out, a, b) = (&mut out[..n], &a[..n], &b[..n]);
+        for i in 0..n {
+            out[i] = a[i] + t * (b[i] - a[i]);
+        }
     }
 }
 
@@ -100,11 +165,12 @@ fn exp_f32(x: f32) -> f32 {
     y * f32::from_bits(((n as i32 + 127) << 23) as u32)
 }
 
-/// `out = 1 / (1 + e^−z)` per element.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn sigmoid(out: &mut [f32], z: &[f32]) {
-    for (o, &x) in out.iter_mut().zip(z) {
-        *o = 1.0 / (1.0 + exp_f32(-x));
+per_path! {
+    /// `out = 1 / (1 + e^−z)` per element.
+    fn sigmoid(out: &mut [f32], z: &[f32]) {
+        for (o, &x) in out.iter_mut().zip(z) {
+            *o = 1.0 / (1.0 + exp_f32(-x));
+        }
     }
 }
 
@@ -119,27 +185,29 @@ fn inv_sqrt(x: f32) -> f32 {
     y
 }
 
-/// One row of the soft cone: `dxs[c]` is column `c` minus the base column, `dy` this row minus
-/// the base row, `(du, dv)` the unit direction. Offsets within `base_radius_sq` get 1.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn cone_row(
-    out: &mut [f32],
-    dxs: &[f32],
-    dy: f32,
-    (du, dv): (f32, f32),
-    half_cos: f32,
-    inv_span: f32,
-    base_radius_sq: f32,
-) {
-    let n = out.len().min(dxs.len());
-    let (out, dxs) = (&mut out[..n], &dxs[..n]);
-    let (dy2, dy_dv) = (dy * dy, dy * dv);
-    for i in 0..n {
-        let dx = dxs[i];
-        let n2 = dx * dx + dy2;
-        let psi = (dx * du + dy_dv) * inv_sqrt(n2);
-        let soft = ((psi - half_cos) * inv_span).clamp(0.0, 1.0);
-        out[i] = if n2 > base_radius_sq { soft } else { 1.0 };
+per_path! {
+    /// One row of the soft cone: `dxs[c]` is column `c` minus the base column, `dy` this row minus
+    /// the base row, `direction` the unit `(du, dv)`. Offsets within `base_radius_sq` get 1.
+    fn cone_row(
+        out: &mut [f32],
+        dxs: &[f32],
+        dy: f32,
+        direction: (f32, f32),
+        half_cos: f32,
+        inv_span: f32,
+        base_radius_sq: f32,
+    ) {
+        let (du, dv) = direction;
+        let n = out.len().min(dxs.len());
+        let (out, dxs) = (&mut out[..n], &dxs[..n]);
+        let (dy2, dy_dv) = (dy * dy, dy * dv);
+        for i in 0..n {
+            let dx = dxs[i];
+            let n2 = dx * dx + dy2;
+            let psi = (dx * du + dy_dv) * inv_sqrt(n2);
+            let soft = ((psi - half_cos) * inv_span).clamp(0.0, 1.0);
+            out[i] = if n2 > base_radius_sq { soft } else { 1.0 };
+        }
     }
 }
 
@@ -201,25 +269,26 @@ pub(crate) fn background_96(bg: [u8; 3]) -> [[i16; 32]; 3] {
     out
 }
 
-/// Fused cone + blend over the pixels of `dxs` (column minus base column; `dy` row minus base
-/// row): `dst = bg + w · (src − bg)` with the cone weight `w` of each pixel. `src` and `dst`
-/// hold `3 · dxs.len()` interleaved channels; `bg` is [`background_96`].
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn cone_blend(
-    dst: &mut [u8],
-    src: &[u8],
-    dxs: &[f32],
-    dy: f32,
-    p: &ConeWeights,
-    bg: &[[i16; 32]; 3],
-) {
-    multiversion::target::match_target! {
-        "x86_64+avx512f+avx512bw" => crate::simd512::cone_blend(dst, src, dxs, dy, p, bg),
-        _ => cone_blend_portable(dst, src, dxs, dy, p, bg),
+explicit_simd! {
+    /// Fused cone + blend over the pixels of `dxs` (column minus base column; `dy` row minus
+    /// base row): `dst = bg + w · (src − bg)` with the cone weight `w` of each pixel. `src` and
+    /// `dst` hold `3 · dxs.len()` interleaved channels; `bg` is [`background_96`].
+    fn cone_blend(
+        dst: &mut [u8],
+        src: &[u8],
+        dxs: &[f32],
+        dy: f32,
+        p: &ConeWeights,
+        bg: &[[i16; 32]; 3],
+    ) -> () {
+        avx512: crate::simd512::cone_blend(dst, src, dxs, dy, p, bg),
+        avx2: crate::simd256::cone_blend(dst, src, dxs, dy, p, bg),
+        baseline: cone_blend_portable(dst, src, dxs, dy, p, bg),
     }
 }
 
-/// [`cone_blend`] without explicit SIMD: the same weights from the accurate [`inv_sqrt`].
+/// [`cone_blend`] without explicit SIMD: the weights from [`inv_sqrt`], or for narrow cones
+/// from the exact `1 / √x`.
 #[inline(always)]
 fn cone_blend_portable(
     dst: &mut [u8],
@@ -234,7 +303,9 @@ fn cone_blend_portable(
     let bg = [bg[0][0], bg[0][1], bg[0][2]];
     for ((d, s), &dx) in dst.chunks_exact_mut(3).zip(src.chunks_exact(3)).zip(dxs) {
         let n2 = dx * dx + dy2;
-        let psi = (dx * p.du + dy_dv) * inv_sqrt(n2);
+        // Narrow cones magnify ψ's error by `scale`: there the exact reciprocal square root.
+        let r = if p.narrow { 1.0 / n2.sqrt() } else { inv_sqrt(n2) };
+        let psi = (dx * p.du + dy_dv) * r;
         // NaN at the base pixel: `clamp` keeps it, and the magic rounding maps it to some weight.
         let w = (psi * p.scale + p.offset).clamp(0.0, p.one);
         let w = ((w + MAGIC).to_bits() & 0xFFFF) as i16;
@@ -244,27 +315,10 @@ fn cone_blend_portable(
     }
 }
 
-/// Whether this CPU runs the AVX-512 clones of the kernels here (the features of their
-/// `multiversion` target): then the fused attention rows use the unpack order of
-/// [`slot_channel`].
-pub(crate) fn unpack_layout() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512f")
-            && std::is_x86_feature_detected!("avx512bw")
-            && std::is_x86_feature_detected!("avx512vl")
-            && std::is_x86_feature_detected!("avx2")
-            && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
 /// The channel (index into a row of `n` interleaved channels) held by slot `j` in the unpack
-/// order: within each whole 64-channel block, first the low and then the high 8 bytes of each
-/// 16-byte lane (the order of `vpunpcklbw` / `vpunpckhbw`); the remainder in natural order.
+/// order of the AVX-512 attention rows: within each whole 64-channel block, first the low and
+/// then the high 8 bytes of each 16-byte lane (the order of `vpunpcklbw` / `vpunpckhbw`); the
+/// remainder in natural order.
 pub(crate) fn slot_channel(j: usize, n: usize) -> usize {
     if j >= n / 64 * 64 {
         return j;
@@ -274,12 +328,44 @@ pub(crate) fn slot_channel(j: usize, n: usize) -> usize {
     64 * block + 16 * (m / 8) + 8 * half + m % 8
 }
 
-/// Attention guidance's fused row, Q15: per channel `w = a + round(d · t / 2¹⁵)` (`a` the
-/// weights of the grid row above, `d` the difference to the row below, `t` in Q15), then
-/// `dst = bg + round((src − bg) · w / 2¹⁵)`. `a`, `d` and `bg` have one entry per channel slot,
-/// in the unpack order of [`slot_channel`] when `unpacked`, else in natural order.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn lerp_blend(
+explicit_simd! {
+    /// Attention guidance's fused row, Q15: per channel `w = a + round(d · t / 2¹⁵)` (`a` the
+    /// weights of the grid row above, `d` the difference to the row below, `t` in Q15), then
+    /// `dst = bg + round((src − bg) · w / 2¹⁵)`. `a`, `d` and `bg` have one entry per channel
+    /// slot, in the unpack order of [`slot_channel`] when `unpacked` (the AVX-512 path's layout),
+    /// else in natural order. Every path gives the same bytes.
+    fn lerp_blend(
+        dst: &mut [u8],
+        src: &[u8],
+        a: &[i16],
+        d: &[i16],
+        t: i16,
+        bg: &[i16],
+        unpacked: bool,
+    ) -> () {
+        avx512: {
+            let n = dst.len().min(src.len()).min(a.len()).min(d.len()).min(bg.len());
+            let mut done = 0;
+            if unpacked {
+                done = crate::simd512::lerp_blend_unpacked(&mut dst[..n], src, a, d, t, bg);
+            }
+            let (s, aa, dd, b) = (&src[done..n], &a[done..n], &d[done..n], &bg[done..n]);
+            done += crate::simd512::lerp_blend(&mut dst[done..n], s, aa, dd, t, b);
+            lerp_blend_rest(dst, src, a, d, t, bg, unpacked, done)
+        },
+        avx2: {
+            let done = if unpacked { 0 } else { crate::simd256::lerp_blend(dst, src, a, d, t, bg) };
+            lerp_blend_rest(dst, src, a, d, t, bg, unpacked, done)
+        },
+        baseline: lerp_blend_rest(dst, src, a, d, t, bg, unpacked, 0),
+    }
+}
+
+/// The channels of [`lerp_blend`] from `done` on (natural order there), or all of them in slot
+/// order when `unpacked` and nothing was done.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn lerp_blend_rest(
     dst: &mut [u8],
     src: &[u8],
     a: &[i16],
@@ -287,20 +373,10 @@ pub(crate) fn lerp_blend(
     t: i16,
     bg: &[i16],
     unpacked: bool,
+    done: usize,
 ) {
     let n = dst.len().min(src.len()).min(a.len()).min(d.len()).min(bg.len());
     let (dst, src, a, d, bg) = (&mut dst[..n], &src[..n], &a[..n], &d[..n], &bg[..n]);
-    let done = multiversion::target::match_target! {
-        "x86_64+avx512f+avx512bw" => {
-            let mut done = 0;
-            if unpacked {
-                done = crate::simd512::lerp_blend_unpacked(dst, src, a, d, t, bg);
-            }
-            let (s, aa, dd, b) = (&src[done..], &a[done..], &d[done..], &bg[done..]);
-            done + crate::simd512::lerp_blend(&mut dst[done..], s, aa, dd, t, b)
-        },
-        _ => 0,
-    };
     if unpacked && done == 0 {
         for j in 0..n {
             let c = slot_channel(j, n);
@@ -308,52 +384,73 @@ pub(crate) fn lerp_blend(
         }
         return;
     }
-    lerp_blend_portable(&mut dst[done..], &src[done..], &a[done..], &d[done..], t, &bg[done..]);
-}
-
-#[inline(always)]
-fn lerp_blend_portable(dst: &mut [u8], src: &[u8], a: &[i16], d: &[i16], t: i16, bg: &[i16]) {
-    let n = dst.len().min(src.len()).min(a.len()).min(d.len()).min(bg.len());
-    let (dst, src, a, d, bg) = (&mut dst[..n], &src[..n], &a[..n], &d[..n], &bg[..n]);
-    for i in 0..n {
+    for i in done..n {
         dst[i] = blend_hrs(src[i], a[i] + mulhrs(d[i], t), bg[i]);
     }
 }
 
-/// Per-pixel weights spread over the channel slots of a row: `out[j] = px[slot_pixel[j]]`.
-/// `first` / `idx` describe the whole 64-slot blocks for the AVX-512 path (see
-/// `simd512::spread_blocks`; empty to skip it), and `px` has 32 entries of padding.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn spread_slots(
-    out: &mut [i16],
-    px: &[i16],
-    slot_pixel: &[u32],
-    first: &[u32],
-    idx: &[i16],
-) {
-    let done = multiversion::target::match_target! {
-        "x86_64+avx512f+avx512bw" => crate::simd512::spread_blocks(out, px, first, idx),
-        _ => {
-            let _ = (first, idx);
-            0
+explicit_simd! {
+    /// Per-pixel weights spread over the channel slots of a row: `out[j] = px[slot_pixel[j]]`.
+    /// `first` / `idx` describe the whole 64-slot blocks for the AVX-512 path (see
+    /// `simd512::spread_blocks`; empty to skip it); the AVX2 path takes slots in natural order.
+    /// `px` has 32 entries of padding.
+    fn spread_slots(
+        out: &mut [i16],
+        px: &[i16],
+        slot_pixel: &[u32],
+        first: &[u32],
+        idx: &[i16],
+    ) -> () {
+        avx512: {
+            let done = crate::simd512::spread_blocks(out, px, first, idx);
+            spread_slots_rest(out, px, slot_pixel, done)
         },
-    };
+        avx2: {
+            let _ = idx;
+            let natural = first.is_empty();
+            let done = if natural { crate::simd256::spread3(out, px) } else { 0 };
+            spread_slots_rest(out, px, slot_pixel, done)
+        },
+        baseline: {
+            let _ = (first, idx);
+            spread_slots_rest(out, px, slot_pixel, 0)
+        },
+    }
+}
+
+#[inline(always)]
+fn spread_slots_rest(out: &mut [i16], px: &[i16], slot_pixel: &[u32], done: usize) {
     let n = out.len().min(slot_pixel.len());
     for j in done..n {
         out[j] = px[slot_pixel[j] as usize];
     }
 }
 
-/// One grid row interpolated at every channel slot, in Q15 (`round(m · 2¹⁵)`, at most 32767):
-/// `out[j] = q15(row[i0[j]] + t[j] · (row[i1[j]] − row[i0[j]]))`; indices must be in the row.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn lerp_q15_row(out: &mut [i16], row: &[f32], i0: &[i32], i1: &[i32], t: &[f32]) {
+explicit_simd! {
+    /// One grid row interpolated at every pixel, in Q15 (`round(m · 2¹⁵)`, at most 32767):
+    /// `out[j] = q15(row[i0[j]] + t[j] · (row[i1[j]] − row[i0[j]]))`; indices must be in the
+    /// row.
+    fn lerp_q15_row(out: &mut [i16], row: &[f32], i0: &[i32], i1: &[i32], t: &[f32]) -> () {
+        avx512: {
+            let n = out.len().min(i0.len()).min(i1.len()).min(t.len());
+            let (o, a, b, w) = (&mut out[..n], &i0[..n], &i1[..n], &t[..n]);
+            let done = crate::simd512::lerp_q15_row16(o, row, a, b, w);
+            lerp_q15_rest(out, row, i0, i1, t, done)
+        },
+        avx2: {
+            let n = out.len().min(i0.len()).min(i1.len()).min(t.len());
+            let (o, a, b, w) = (&mut out[..n], &i0[..n], &i1[..n], &t[..n]);
+            let done = crate::simd256::lerp_q15_row16(o, row, a, b, w);
+            lerp_q15_rest(out, row, i0, i1, t, done)
+        },
+        baseline: lerp_q15_rest(out, row, i0, i1, t, 0),
+    }
+}
+
+#[inline(always)]
+fn lerp_q15_rest(out: &mut [i16], row: &[f32], i0: &[i32], i1: &[i32], t: &[f32], done: usize) {
     const MAGIC: f32 = 12_582_912.0;
     let n = out.len().min(i0.len()).min(i1.len()).min(t.len());
-    let done = multiversion::target::match_target! {
-        "x86_64+avx512f+avx512bw" => crate::simd512::lerp_q15_row16(&mut out[..n], row, &i0[..n], &i1[..n], &t[..n]),
-        _ => 0,
-    };
     let Some(last) = row.len().checked_sub(1) else { return };
     for j in done..n {
         let v0 = row[(i0[j] as usize).min(last)];
@@ -363,11 +460,12 @@ pub(crate) fn lerp_q15_row(out: &mut [i16], row: &[f32], i0: &[i32], i1: &[i32],
     }
 }
 
-/// `out = next − cur`.
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn diff_i16(out: &mut [i16], next: &[i16], cur: &[i16]) {
-    for ((o, &n), &c) in out.iter_mut().zip(next).zip(cur) {
-        *o = n - c;
+per_path! {
+    /// `out = next − cur`.
+    fn diff_i16(out: &mut [i16], next: &[i16], cur: &[i16]) {
+        for ((o, &n), &c) in out.iter_mut().zip(next).zip(cur) {
+            *o = n - c;
+        }
     }
 }
 
@@ -393,8 +491,8 @@ mod tests {
         }
     }
 
-    /// The dispatched cone kernel (AVX-512 where available) and the portable one agree within
-    /// one level, over odd lengths (partial blocks), wide and narrow cones.
+    /// Every cone kernel this CPU runs and the portable one agree within one level, over odd
+    /// lengths (partial blocks), wide and narrow cones.
     #[test]
     fn cone_kernels_agree() {
         let mut s = 5u64;
@@ -412,11 +510,17 @@ mod tests {
             let dy = ((next() * 2.0 - 1.0) * 80.0) as f32;
             let src: Vec<u8> = (0..3 * n).map(|_| (next() * 256.0) as u8).collect();
             let bg = background_96([128, 3, 250]);
-            let (mut a, mut b) = (vec![0u8; 3 * n], vec![0u8; 3 * n]);
-            cone_blend(&mut a, &src, &dxs, dy, &p, &bg);
+            let mut b = vec![0u8; 3 * n];
             cone_blend_portable(&mut b, &src, &dxs, dy, &p, &bg);
-            for (i, (x, y)) in a.iter().zip(&b).enumerate() {
-                assert!(x.abs_diff(*y) <= 1, "case {case} n {n} channel {i}: {x} vs {y}");
+            for path in KernelPath::supported() {
+                let mut a = vec![0u8; 3 * n];
+                cone_blend(path, &mut a, &src, &dxs, dy, &p, &bg);
+                for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+                    assert!(
+                        x.abs_diff(*y) <= 1,
+                        "{path}: case {case} n {n} channel {i}: {x} vs {y}"
+                    );
+                }
             }
         }
     }
@@ -441,11 +545,14 @@ mod tests {
             assert!(rel < 5e-7, "exp({x}): {rel}");
         }
         let z: Vec<f32> = (-400..=400).map(|i| i as f32 * 0.25).collect();
-        let mut s = vec![0.0; z.len()];
-        sigmoid(&mut s, &z);
-        for (&x, &y) in z.iter().zip(&s) {
-            let exact = 1.0 / (1.0 + (-f64::from(x)).exp());
-            assert!((f64::from(y) - exact).abs() < 1e-7 && (0.0..=1.0).contains(&y), "{x}: {y}");
+        for path in KernelPath::supported() {
+            let mut s = vec![0.0; z.len()];
+            sigmoid(path, &mut s, &z);
+            for (&x, &y) in z.iter().zip(&s) {
+                let exact = 1.0 / (1.0 + (-f64::from(x)).exp());
+                let ok = (f64::from(y) - exact).abs() < 1e-7 && (0.0..=1.0).contains(&y);
+                assert!(ok, "{path}: {x}: {y}");
+            }
         }
     }
 

@@ -12,9 +12,12 @@ mod blend;
 mod camera;
 mod error;
 mod frame;
+mod kernel_path;
 mod kernels;
 mod pose;
 mod schedule;
+#[cfg(target_arch = "x86_64")]
+mod simd256;
 #[cfg(target_arch = "x86_64")]
 mod simd512;
 
@@ -28,5 +31,6 @@ pub use blend::{DEFAULT_BACKGROUND, blend, blend_into};
 pub use camera::{CameraPose, ImageTransform, Intrinsics, PinholeCamera};
 pub use error::{GuidanceError, NotApplicable};
 pub use frame::{GuideOutcome, Mask, MaskOutcome, RgbFrame};
+pub use kernel_path::KernelPath;
 pub use pose::{EefPose, Orientation};
 pub use schedule::{AttentionFrequency, BlurSchedule, PRESETS, Preset, Schedule, StepPlan, preset};

@@ -17,6 +17,11 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[derive(Parser)]
 #[command(name = "ata", version, about)]
 struct Cli {
+    /// Guidance kernels to run on: avx512, avx2 or baseline (default: the fastest this CPU
+    /// supports). For benchmarks and for ruling a kernel out; every path gives the same
+    /// results within the documented rounding bound.
+    #[arg(long, global = true, env = "ATA_KERNEL_PATH", value_name = "PATH")]
+    kernel_path: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -36,6 +41,14 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if let Some(name) = &cli.kernel_path {
+        let chosen = ata_guidance::KernelPath::from_name(name)
+            .and_then(|path| ata_guidance::KernelPath::set_current(path));
+        if let Err(e) = chosen {
+            eprintln!("error: --kernel-path: {e}");
+            return ExitCode::from(2);
+        }
+    }
     match cli.command {
         Command::Mask(cmd) => mask::run(cmd),
         Command::Serve(args) => exit_code(ata_server::serve(*args)),

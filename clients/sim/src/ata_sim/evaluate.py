@@ -251,7 +251,7 @@ def parse_attention_map(text: str) -> tuple[int, float] | None:
 
 def self_guided(obs: Any, layer: int, contrast: float, peak: bool = False) -> Any:
     """``obs.image`` greyed with the policy's own attention at ``layer``, z-score x ``contrast``."""
-    from .policy import PolicyConfig, preprocess_image, state_vector, tokenize
+    from .encoding import PolicyConfig, preprocess_image, state_vector, tokenize
 
     if "session" not in _W:
         import onnxruntime as ort
@@ -618,7 +618,7 @@ def write_pictures(
     import onnxruntime as ort
     from PIL import Image
 
-    from .policy import tokenize
+    from .encoding import tokenize
 
     ref = load_reference(REPO)
     sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])

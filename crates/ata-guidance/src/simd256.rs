@@ -1,0 +1,322 @@
+//! Explicit AVX2 + FMA row kernels for the fused guidance paths, the counterpart of `simd512`
+//! for CPUs without AVX-512 (AMD Zen 1–3, Intel client cores). They are only called from the
+//! AVX2 clones of the dispatchers in `kernels`, so every call site has these target features (no
+//! `unsafe`: loads and stores go through `bytemuck`, the intrinsics are register-only).
+//!
+//! Channels stay in natural order: bytes are widened with `vpmovzxbw` and narrowed with
+//! `vpackuswb` + `vpermq`. Per-pixel weights reach the three channels of their pixel through
+//! in-lane byte shuffles (`vpshufb`) of a 16-pixel register, AVX2 having no `vpermw`.
+
+use std::arch::x86_64::{
+    __m128i, __m256, __m256i, _mm256_add_epi16, _mm256_add_ps, _mm256_blendv_ps,
+    _mm256_castsi256_ps, _mm256_castsi256_si128, _mm256_cmpgt_epi32, _mm256_cvtepu8_epi16,
+    _mm256_cvtps_epi32, _mm256_fmadd_ps, _mm256_fnmadd_ps, _mm256_max_epi16, _mm256_min_ps,
+    _mm256_mul_ps, _mm256_mulhrs_epi16, _mm256_packs_epi32, _mm256_packus_epi16,
+    _mm256_permute2x128_si256, _mm256_permute4x64_epi64, _mm256_permutevar8x32_ps, _mm256_rsqrt_ps,
+    _mm256_set1_epi16, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_si256,
+    _mm256_shuffle_epi8, _mm256_sub_epi16, _mm256_sub_ps,
+};
+
+use crate::kernels::{ConeWeights, PIXELS_PER_BLOCK};
+
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn load_ps(s: &[f32]) -> __m256 {
+    bytemuck::pod_read_unaligned(bytemuck::cast_slice(&s[..8]))
+}
+
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn load_i32(s: &[i32]) -> __m256i {
+    bytemuck::pod_read_unaligned(bytemuck::cast_slice(&s[..8]))
+}
+
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn load_epi16(s: &[i16]) -> __m256i {
+    bytemuck::pod_read_unaligned(bytemuck::cast_slice(&s[..16]))
+}
+
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn store_epi16(d: &mut [i16], v: __m256i) {
+    bytemuck::cast_slice_mut::<i16, u8>(&mut d[..16]).copy_from_slice(bytemuck::bytes_of(&v));
+}
+
+/// 16 bytes, zero-extended to 16 × i16.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn load_u8x16(s: &[u8]) -> __m256i {
+    let v: __m128i = bytemuck::pod_read_unaligned(&s[..16]);
+    _mm256_cvtepu8_epi16(v)
+}
+
+/// Two registers of 16 × i16 (values in 0..=255, or saturated to it) as 32 bytes, in order.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn store_u8x32(d: &mut [u8], lo: __m256i, hi: __m256i) {
+    let packed = _mm256_permute4x64_epi64::<0xD8>(_mm256_packus_epi16(lo, hi));
+    d[..32].copy_from_slice(bytemuck::bytes_of(&packed));
+}
+
+/// `vpshufb` tables spreading 16 pixel weights (i16, natural order) over their 48 interleaved
+/// RGB channels, one per output register `k`: register `k` takes channel `16k + i` from pixel
+/// `(16k + i) / 3`. Its source is lane 0 broadcast (`k = 0`), the register as is (`k = 1`) or
+/// lane 1 broadcast (`k = 2`): each output lane then finds its pixels in its own lane.
+const SPREAD: [[i8; 32]; 3] = {
+    let mut t = [[0i8; 32]; 3];
+    let mut k = 0;
+    while k < 3 {
+        let mut i = 0;
+        while i < 16 {
+            let pixel = (16 * k + i) / 3;
+            let lane = i / 8;
+            // The pixel's position inside the lane the shuffle reads from.
+            let at = match k {
+                0 => pixel,
+                1 => pixel - 8 * lane,
+                _ => pixel - 8,
+            };
+            let mut b = 0;
+            while b < 2 {
+                t[k][2 * i + b] = (2 * at + b) as i8;
+                b += 1;
+            }
+            i += 1;
+        }
+        k += 1;
+    }
+    t
+};
+
+/// The three registers of channel weights (48 channels) of 16 pixel weights in natural order.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn spread48(w: __m256i, tables: &[__m256i; 3]) -> [__m256i; 3] {
+    let lo = _mm256_permute2x128_si256::<0x00>(w, w);
+    let hi = _mm256_permute2x128_si256::<0x11>(w, w);
+    [
+        _mm256_shuffle_epi8(lo, tables[0]),
+        _mm256_shuffle_epi8(w, tables[1]),
+        _mm256_shuffle_epi8(hi, tables[2]),
+    ]
+}
+
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn spread_tables() -> [__m256i; 3] {
+    SPREAD.map(|t| bytemuck::pod_read_unaligned(bytemuck::cast_slice(&t)))
+}
+
+/// Broadcast constants of the cone kernel.
+struct ConeConsts {
+    /// `du · scale`.
+    du: __m256,
+    offset: __m256,
+    one: __m256,
+    half: __m256,
+    three_halves: __m256,
+}
+
+/// Cone weights of 8 pixels in i32 lanes: `round(min(ψ · scale + offset, one))`. `rsqrt`'s
+/// 12-bit estimate takes one Newton step (relative error ≈ 3e-7), narrow cones a second one;
+/// the `min` keeps the conversion from overflowing (NaN, at the base pixel, becomes `one` and
+/// is patched by the caller). Negative weights are clamped to 0 after the pack.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn cone_q15<const NARROW: bool>(dx: __m256, dy2: __m256, dy_dv: __m256, c: &ConeConsts) -> __m256i {
+    let n2 = _mm256_fmadd_ps(dx, dx, dy2);
+    let dot = _mm256_fmadd_ps(dx, c.du, dy_dv);
+    let newton = |r: __m256| {
+        let t = _mm256_mul_ps(_mm256_mul_ps(n2, r), r);
+        _mm256_mul_ps(r, _mm256_fnmadd_ps(t, c.half, c.three_halves))
+    };
+    let mut r = newton(_mm256_rsqrt_ps(n2));
+    if NARROW {
+        r = newton(r);
+    }
+    _mm256_cvtps_epi32(_mm256_min_ps(_mm256_fmadd_ps(dot, r, c.offset), c.one))
+}
+
+/// Fused cone + blend over whole pixels, as `simd512::cone_blend`: `dst = blend(src, cone
+/// weight of dxs[i], bg)` with `dxs[i]` the column minus the base column and `dy` the row minus
+/// the base row; `bg` is the background over 96 channels starting at a red channel. Slices are
+/// trimmed to `min(dxs, src / 3, dst / 3)` pixels.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn cone_blend(
+    dst: &mut [u8],
+    src: &[u8],
+    dxs: &[f32],
+    dy: f32,
+    p: &ConeWeights,
+    bg: &[[i16; 32]; 3],
+) {
+    if p.narrow {
+        cone_blend_impl::<true>(dst, src, dxs, dy, p, bg);
+    } else {
+        cone_blend_impl::<false>(dst, src, dxs, dy, p, bg);
+    }
+}
+
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn cone_blend_impl<const NARROW: bool>(
+    dst: &mut [u8],
+    src: &[u8],
+    dxs: &[f32],
+    dy: f32,
+    p: &ConeWeights,
+    bg: &[[i16; 32]; 3],
+) {
+    let n = dxs.len().min(src.len() / 3).min(dst.len() / 3);
+    let c = ConeConsts {
+        du: _mm256_set1_ps(p.du * p.scale),
+        offset: _mm256_set1_ps(p.offset),
+        one: _mm256_set1_ps(p.one),
+        half: _mm256_set1_ps(0.5),
+        three_halves: _mm256_set1_ps(1.5),
+    };
+    let (dy2, dy_dv) = (_mm256_set1_ps(dy * dy), _mm256_set1_ps(dy * (p.dv * p.scale)));
+    let zero = _mm256_setzero_si256();
+    let tables = spread_tables();
+    let flat: &[i16] = bytemuck::cast_slice(bg);
+    let bgv: [__m256i; 6] = std::array::from_fn(|k| load_epi16(&flat[16 * k..]));
+    let block = |d: &mut [u8], s: &[u8], dx: &[f32]| {
+        let w: [__m256i; 4] =
+            std::array::from_fn(|q| cone_q15::<NARROW>(load_ps(&dx[8 * q..]), dy2, dy_dv, &c));
+        let mut y = [zero; 6];
+        for half in 0..2 {
+            // Saturating pack (> 32767 becomes 32767), back in pixel order, negatives to 0.
+            let packed = _mm256_packs_epi32(w[2 * half], w[2 * half + 1]);
+            let wh = _mm256_max_epi16(_mm256_permute4x64_epi64::<0xD8>(packed), zero);
+            for (k, wk) in spread48(wh, &tables).into_iter().enumerate() {
+                let (at, b) = (48 * half + 16 * k, bgv[3 * half + k]);
+                let x = _mm256_sub_epi16(load_u8x16(&s[at..]), b);
+                y[3 * half + k] = _mm256_add_epi16(_mm256_mulhrs_epi16(x, wk), b);
+            }
+        }
+        for (pair, out) in y.chunks_exact(2).zip(d.chunks_exact_mut(32)) {
+            store_u8x32(out, pair[0], pair[1]);
+        }
+    };
+    let whole = n / PIXELS_PER_BLOCK * PIXELS_PER_BLOCK;
+    let (src, dst, dxs) = (&src[..3 * n], &mut dst[..3 * n], &dxs[..n]);
+    for ((d, s), dx) in dst[..3 * whole]
+        .chunks_exact_mut(3 * PIXELS_PER_BLOCK)
+        .zip(src[..3 * whole].chunks_exact(3 * PIXELS_PER_BLOCK))
+        .zip(dxs[..whole].chunks_exact(PIXELS_PER_BLOCK))
+    {
+        block(d, s, dx);
+    }
+    let rest = n - whole;
+    if rest > 0 {
+        let (mut d, mut s, mut dx) = ([0u8; 96], [0u8; 96], [0f32; 32]);
+        s[..3 * rest].copy_from_slice(&src[3 * whole..]);
+        dx[..rest].copy_from_slice(&dxs[whole..]);
+        block(&mut d, &s, &dx);
+        dst[3 * whole..].copy_from_slice(&d[..3 * rest]);
+    }
+}
+
+/// `vpackuswb` of a register with itself leaves its bytes in lanes 0 and 1 (64-bit elements 0
+/// and 2): gather them into the low 128 bits.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn store_order(packed: __m256i) -> __m256i {
+    _mm256_permute4x64_epi64::<0x08>(packed)
+}
+
+/// Attention guidance's fused row in natural channel order, as `simd512::lerp_blend`: weight
+/// `w = a + round(d · t / 2¹⁵)` per channel, then `dst = bg + round((src − bg) · w / 2¹⁵)`.
+/// Whole 32-channel blocks only; returns how many channels were done.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn lerp_blend(
+    dst: &mut [u8],
+    src: &[u8],
+    a: &[i16],
+    d: &[i16],
+    t: i16,
+    bg: &[i16],
+) -> usize {
+    let n = dst.len().min(src.len()).min(a.len()).min(d.len()).min(bg.len()) / 32 * 32;
+    let tv = _mm256_set1_epi16(t);
+    for ((((o, s), a), d), b) in dst[..n]
+        .chunks_exact_mut(32)
+        .zip(src[..n].chunks_exact(32))
+        .zip(a[..n].chunks_exact(32))
+        .zip(d[..n].chunks_exact(32))
+        .zip(bg[..n].chunks_exact(32))
+    {
+        let y: [__m256i; 2] = std::array::from_fn(|h| {
+            let at = 16 * h;
+            let w = _mm256_add_epi16(
+                load_epi16(&a[at..]),
+                _mm256_mulhrs_epi16(load_epi16(&d[at..]), tv),
+            );
+            let bgv = load_epi16(&b[at..]);
+            let x = _mm256_sub_epi16(load_u8x16(&s[at..]), bgv);
+            _mm256_add_epi16(_mm256_mulhrs_epi16(x, w), bgv)
+        });
+        store_u8x32(o, y[0], y[1]);
+    }
+    n
+}
+
+/// One grid row (at most 16 cells) interpolated at every pixel and converted to Q15, as
+/// `simd512::lerp_q15_row16`: `out[j] = q15(row[i0[j]] + t[j] · (row[i1[j]] − row[i0[j]]))`,
+/// the cells gathered by two `vpermps` and a blend per 8 pixels. Whole 8-pixel chunks only;
+/// returns how many were done.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn lerp_q15_row16(
+    out: &mut [i16],
+    row: &[f32],
+    i0: &[i32],
+    i1: &[i32],
+    t: &[f32],
+) -> usize {
+    if row.is_empty() || row.len() > 16 {
+        return 0;
+    }
+    let mut cells = [0f32; 16];
+    cells[..row.len()].copy_from_slice(row);
+    let (lo, hi) = (load_ps(&cells[..8]), load_ps(&cells[8..]));
+    let seven = _mm256_set1_epi32(7);
+    let gather = |idx: __m256i| {
+        let upper = _mm256_castsi256_ps(_mm256_cmpgt_epi32(idx, seven));
+        _mm256_blendv_ps(
+            _mm256_permutevar8x32_ps(lo, idx),
+            _mm256_permutevar8x32_ps(hi, idx),
+            upper,
+        )
+    };
+    let (q_one, q_max) = (_mm256_set1_ps(32768.0), _mm256_set1_ps(32767.0));
+    let n = out.len().min(i0.len()).min(i1.len()).min(t.len()) / 8 * 8;
+    for (((o, i0), i1), t) in out[..n]
+        .chunks_exact_mut(8)
+        .zip(i0[..n].chunks_exact(8))
+        .zip(i1[..n].chunks_exact(8))
+        .zip(t[..n].chunks_exact(8))
+    {
+        let (v0, v1) = (gather(load_i32(i0)), gather(load_i32(i1)));
+        let v = _mm256_add_ps(v0, _mm256_mul_ps(load_ps(t), _mm256_sub_ps(v1, v0)));
+        let q = _mm256_cvtps_epi32(_mm256_min_ps(_mm256_mul_ps(v, q_one), q_max));
+        let q16 = _mm256_castsi256_si128(store_order(_mm256_packs_epi32(q, q)));
+        bytemuck::cast_slice_mut::<i16, u8>(o).copy_from_slice(bytemuck::bytes_of(&q16));
+    }
+    n
+}
+
+/// Per-pixel Q15 weights spread over the channels of their pixels in natural order:
+/// `out[j] = px[j / 3]`. Whole 48-channel blocks only, while `px` holds the 16 pixels of the
+/// block; returns how many channels were done.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn spread3(out: &mut [i16], px: &[i16]) -> usize {
+    let tables = spread_tables();
+    let blocks = (out.len() / 48).min(px.len() / 16);
+    for (o, p) in out.chunks_exact_mut(48).zip(px.chunks_exact(16)).take(blocks) {
+        for (k, v) in spread48(load_epi16(p), &tables).into_iter().enumerate() {
+            store_epi16(&mut o[16 * k..], v);
+        }
+    }
+    48 * blocks
+}
