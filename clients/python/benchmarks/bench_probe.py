@@ -106,6 +106,16 @@ def main() -> None:
         sync()
 
     eager_ms = interleaved_medians({"eager": eager_full}, max(3, args.repeats // 3))["eager"]
+    model.set_attn_implementation("sdpa")
+
+    # the torch backend's start-up self-check: every layer, one probe pass + one eager pass
+    checker = AttentionProbe(model, 0)
+    check_ms = []
+    for _ in range(max(3, args.repeats // 3)):
+        rep = checker.verify(inputs, spans, layers=list(range(n)))
+        assert rep.ok, rep.message()
+        check_ms.append(rep.seconds * 1e3)
+    verify_ms = statistics.median(check_ms)
 
     print(
         f"torch {torch.__version__}, transformers {transformers.__version__}, device {args.device}, "
@@ -123,6 +133,7 @@ def main() -> None:
         name = f"probe L={layer}"
         print(f"{name:>28} {med[name]:9.2f} {med[name] / full_ms:8.2f} {runs_of[name]:>11}")
     print(f"{'full eager + output_attns':>28} {eager_ms:9.2f} {eager_ms / full_ms:8.2f} {n:>11}")
+    print(f"{'self-check, all layers':>28} {verify_ms:9.2f} {verify_ms / full_ms:8.2f} {2 * n:>11}")
 
 
 if __name__ == "__main__":

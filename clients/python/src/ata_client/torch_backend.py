@@ -3,6 +3,7 @@ FlashAttention-compatible attention probe (:mod:`ata_client.probe`) for ``Attent
 
     python -m ata_client.torch_backend --model PATH [--adapter module:Class] [--listen 127.0.0.1:50052]
         [--device cpu|cuda] [--dtype float32|bfloat16|float16] [--attn-implementation sdpa|eager|flash_attention_2]
+        [--no-self-check] [--self-check-tolerance TOL]
 
 ``PATH`` is a local model directory (``save_pretrained``); nothing is downloaded
 (``HF_HUB_OFFLINE=1`` is set).  Then ``ata serve --backend grpc://127.0.0.1:50052``.
@@ -11,7 +12,11 @@ How a model plugs in: a :class:`VlaAdapter` turns an :class:`~ata_client.types.O
 into model inputs plus the image-token spans (``encode``), runs the model (``forward``) and
 turns the outputs into the action chunk (``decode``).  :class:`TorchBackend` uses it for
 ``Predict`` (encode -> forward -> decode) and ``Attention`` (encode -> probe at layer L, early
-exit after layer L -- the model itself may run with SDPA or FlashAttention).
+exit after layer L -- the model itself may run with SDPA or FlashAttention).  At start-up the
+backend checks the probe on the model it serves (:meth:`TorchBackend.check`: the probe's row on
+every attention layer against one eager pass, on the adapter's sample observation) and refuses
+``Attention`` on the layers where they differ, naming the family, the layer and the error
+(``--no-self-check`` skips it; docs/probe.md has what it costs).
 
 The built-in adapter, :class:`ActionHeadAdapter`, is the documented simple contract: a
 directory holding
@@ -56,8 +61,8 @@ import torch
 from torch import nn
 
 from .errors import InternalError, InvalidArgumentError
-from .probe import AttentionProbe, ImageSpan, ProbeError
-from .types import BackendInfo, CameraSpec, Observation, TokenLayout
+from .probe import AttentionProbe, ImageSpan, ProbeError, VerifyReport
+from .types import BackendInfo, CameraSpec, Observation, TokenLayout, observation_from_proto, observation_to_proto
 
 __all__ = [
     "ActionHeadAdapter",
@@ -145,6 +150,20 @@ class VlaAdapter(ABC):
         """The decoder layers to probe (None: found automatically)."""
         return None
 
+    def make_probe(self, layer: int) -> AttentionProbe:
+        """The probe for ``layer`` (override for models whose layers need a probe variant)."""
+        return AttentionProbe(self.probe_model, layer, layers=self.probe_layers)
+
+    def sample_observation(self) -> Observation:
+        """An observation for the start-up self-check: fixed pseudo-random frames of each camera's
+        size (64x64 where the size is free) and a short instruction."""
+        rng = np.random.default_rng(0)
+        images = {
+            c.name: rng.integers(0, 256, (c.height or 64, c.width or 64, 3), dtype=np.uint8)
+            for c in self.info().cameras
+        }
+        return observation_from_proto(observation_to_proto(images, "pick up the red block and put it in the bowl"))
+
 
 class TorchBackend:
     """A :class:`~ata_client.backend.Policy` around a :class:`VlaAdapter`.
@@ -154,11 +173,52 @@ class TorchBackend:
     per camera.  Serve it with :class:`ata_client.backend.BackendServer` (``serialize=True``).
     """
 
-    def __init__(self, adapter: VlaAdapter, *, early_exit: bool = True) -> None:
+    def __init__(
+        self,
+        adapter: VlaAdapter,
+        *,
+        early_exit: bool = True,
+        self_check: bool = True,
+        tolerance: float | None = None,
+    ) -> None:
         self.adapter = adapter
         self.early_exit = early_exit
         self._probes: dict[int, AttentionProbe] = {}
         self._info = adapter.info()
+        #: layer -> why Attention is refused there (from the self-check)
+        self.refused: dict[int, str] = {}
+        #: the start-up self-check's report (None when skipped)
+        self.self_check: VerifyReport | None = None
+        if self_check and self._info.supports_attention:
+            self.self_check = self.check(tolerance=tolerance)
+
+    def check(self, obs: Observation | None = None, *, tolerance: float | None = None) -> VerifyReport:
+        """The self-check: on ``obs`` (default: the adapter's sample observation), the probe's row
+        at every attention layer against one eager forward of the model up to the last layer
+        (:meth:`AttentionProbe.verify`).  Layers above tolerance are refused from then on: their
+        ``Attention`` calls fail with the family, the layer and the error, and the middleware
+        fails open or closed as configured."""
+        obs = obs if obs is not None else self.adapter.sample_observation()
+        with torch.inference_mode():
+            enc = self.adapter.encode(obs)
+            try:
+                probe = self.adapter.make_probe(0)
+            except ProbeError as e:
+                report = VerifyReport(family=type(self.adapter).__name__, errors={}, tolerance=0.0)
+                report.failures = {i: str(e) for i in range(self._info.num_layers)}
+            else:
+                layers = getattr(probe, "attention_layers", list(range(probe.num_layers)))
+                report = probe.verify(enc.inputs, enc.spans, layers=layers, tolerance=tolerance)
+        self.refused = {}
+        if report.ok:
+            log.info("self-check: %s (%.0f ms)", report.message(), report.seconds * 1e3)
+        else:
+            msg = report.message()
+            log.error("self-check failed: %s; Attention is refused on those layers", msg)
+            for i in range(self._info.num_layers):
+                if i in report.failures or report.errors.get(i, 0.0) > report.tolerance:
+                    self.refused[i] = f"attention refused after the start-up self-check: {msg}"
+        return report
 
     def info(self) -> BackendInfo:
         return self._info
@@ -173,13 +233,15 @@ class TorchBackend:
     def _probe(self, layer: int) -> AttentionProbe:
         probe = self._probes.get(layer)
         if probe is None:
-            probe = AttentionProbe(self.adapter.probe_model, layer, layers=self.adapter.probe_layers)
+            probe = self.adapter.make_probe(layer)
             self._probes[layer] = probe
         return probe
 
     def attention(
         self, obs: Observation, layer: int, *, cameras: Sequence[str] = (), per_head: bool = False
     ) -> dict[str, npt.NDArray[np.float32]]:
+        if layer in self.refused:
+            raise InternalError(self.refused[layer])
         with torch.inference_mode():
             enc = self.adapter.encode(obs)
             try:
@@ -488,6 +550,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--attn-implementation", default="sdpa", help="sdpa, eager or flash_attention_2")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     parser.add_argument("--no-early-exit", action="store_true", help="run the whole forward pass for Attention")
+    parser.add_argument(
+        "--no-self-check",
+        action="store_true",
+        help="skip the start-up self-check (the probe against one eager pass of the model; refuses "
+        "Attention on the layers where they differ)",
+    )
+    parser.add_argument(
+        "--self-check-tolerance", type=float, default=None, help="max attention difference (default: per dtype)"
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.threads > 0:
@@ -497,7 +568,12 @@ def main(argv: list[str] | None = None) -> int:
     adapter = load_adapter(
         args.model, args.adapter, device=args.device, dtype=args.dtype, attn_implementation=args.attn_implementation
     )
-    backend = TorchBackend(adapter, early_exit=not args.no_early_exit)
+    backend = TorchBackend(
+        adapter,
+        early_exit=not args.no_early_exit,
+        self_check=not args.no_self_check,
+        tolerance=args.self_check_tolerance,
+    )
     info = backend.info()
     log.info(
         "model %s: %d layers, cameras %s, actions %dx%d",
