@@ -82,6 +82,11 @@ def _quat_to_mat(q: npt.ArrayLike) -> FloatArray:
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+def _rot_z(yaw: float) -> FloatArray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def _rotvec(r: FloatArray) -> FloatArray:
     angle = math.acos(max(-1.0, min(1.0, (np.trace(r) - 1) / 2)))
     if angle < 1e-9:
@@ -115,11 +120,48 @@ class ScriptedExpert:
                     best, side = clear, s
             self.offset = np.array([0.0, side * (radius - 0.012)])
             self.grasp_z = self.t_top - 0.02
-        else:  # LIBERO-Object: at the centre, below the top
+        else:  # LIBERO-Object: below the top (tall ones at 60 % of their height), hand clear of neighbours
             h = self.t_top - self.t_bottom
-            self.offset = np.zeros(2)
-            self.grasp_z = max(self.t_top - min(0.035, 0.5 * h), self.t_bottom + 0.012)
+            self.grasp_z = self.t_bottom + 0.6 * h if h > 0.08 else max(self.t_top - 0.035, self.t_bottom + 0.012)
+            others = [object_points(env, n) for n in env.env.objects_dict if n not in (target, place)]
+            self.offset, yaw = self._clear_grasp(tp, others)
+            self.r0 = _rot_z(yaw) @ self.r0
         self.below = self.grasp_z - self.t_bottom  # how far the object hangs below the grasp point
+
+    #: The hand's footprint around the grasp point: half-length along the fingers' closing axis, half-width.
+    HAND = (0.105, 0.035)
+    #: Widest the open fingers take with a margin (m).
+    OPENING = 0.07
+
+    def _clear_grasp(self, tp: FloatArray, others: list[FloatArray]) -> tuple[FloatArray, float]:
+        """Grasp offset from the target's centre and yaw (0: fingers close along world y, pi/2: along x)
+        whose hand footprint keeps the most clearance from the other objects above the fingers."""
+        ext = tp[:, :2].max(0) - tp[:, :2].min(0)
+        high = [o[o[:, 2] > self.grasp_z + 0.03, :2] for o in others]
+        obstacles = np.concatenate([o for o in high if len(o)]) if any(len(o) for o in high) else np.zeros((0, 2))
+        best: tuple[float, FloatArray, float] = (-np.inf, np.zeros(2), 0.0)
+        for yaw, close_axis in ((0.0, 1), (math.pi / 2, 0)):
+            if ext[close_axis] > self.OPENING:
+                continue
+            free = 1 - close_axis  # the grasp may slide along the object's other axis
+            reach = max(0.0, ext[free] / 2 - 0.015)
+            for shift in (0.0, -reach / 2, reach / 2, -reach, reach):
+                off = np.zeros(2)
+                off[free] = shift
+                c = self.t_centre + off
+                if len(obstacles):
+                    d = np.abs(obstacles - c)
+                    half = np.array([self.HAND[1], self.HAND[1]])
+                    half[close_axis] = self.HAND[0]
+                    gap = np.maximum(d - half, 0.0)
+                    inside = np.all(d < half, axis=1)
+                    clear = float(np.min(np.where(inside, -np.min(half - d, axis=1), np.hypot(gap[:, 0], gap[:, 1]))))
+                else:
+                    clear = 1.0
+                score = min(clear, 0.03) - 0.1 * abs(shift) - 0.001 * (yaw > 0)
+                if score > best[0]:
+                    best = (score, off, yaw)
+        return best[1], best[2]
 
     def _action(self, obs: dict[str, Any], goal: FloatArray, grip: float) -> list[float]:
         a = np.zeros(7)
