@@ -115,6 +115,9 @@ def spans_from_token_id(
 def family_of(model: nn.Module) -> str:
     """The model family for messages: the text config's ``model_type``, else the class name."""
     cfg: Any = getattr(model, "config", None)
+    if cfg is None:  # a wrapper module (an adapter's prefix pass): the first transformers model inside
+        inner = next((m for m in model.modules() if hasattr(m, "config") and hasattr(m.config, "model_type")), None)
+        cfg = getattr(inner, "config", None)
     if cfg is not None:
         try:
             text = cfg.get_text_config()
