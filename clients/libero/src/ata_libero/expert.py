@@ -49,7 +49,8 @@ def object_points(env: Any, name: str) -> FloatArray:
     """World-frame points on every geom of object ``name`` (mesh vertices, primitive corners)."""
     sim = env.sim
     model, data = sim.model._model, sim.data._data
-    root = sim.model.body_name2id(env.env.objects_dict[name].root_body)
+    objs = {**getattr(env.env, "fixtures_dict", {}), **env.env.objects_dict}
+    root = sim.model.body_name2id(objs[name].root_body)
     pts = []
     for g in _subtree_geoms(model, root):
         t, size = int(model.geom_type[g]), np.asarray(model.geom_size[g])
@@ -109,23 +110,39 @@ class ScriptedExpert:
         self.t_top, self.t_bottom = float(tp[:, 2].max()), float(tp[:, 2].min())
         self.p_centre = (pp[:, :2].min(0) + pp[:, :2].max(0)) / 2
         self.p_top = float(pp[:, 2].max())
-        if "spatial" in suite:  # a bowl: by the rim, along the fingers' closing axis (world y)
-            radius = float(np.max(np.abs(tp[:, 1] - self.t_centre[1])))
-            others = [object_points(env, n) for n in env.env.objects_dict if n not in (target,)]
-            best, side = -1.0, 1.0
-            for s in (1.0, -1.0):
-                p = self.t_centre + np.array([0.0, s * (radius - 0.012)])
-                clear = min(float(np.min(np.linalg.norm(o[:, :2] - p, axis=1))) for o in others) if others else 1.0
-                if clear > best:
-                    best, side = clear, s
-            self.offset = np.array([0.0, side * (radius - 0.012)])
+        names = [n for n in env.env.objects_dict if n != target]
+        names += list(getattr(env.env, "fixtures_dict", {}))
+        obstacles = np.concatenate([self._points(n) for n in names]) if names else np.zeros((0, 3))
+        h = self.t_top - self.t_bottom
+        cands: list[tuple[FloatArray, int]] = []  # (offset from the centre, axis the fingers close along)
+        if "spatial" in suite:  # a bowl: pinch its wall, at a rim point along the closing axis
             self.grasp_z = self.t_top - 0.02
-        else:  # LIBERO-Object: below the top (tall ones at 60 % of their height), hand clear of neighbours
-            h = self.t_top - self.t_bottom
+            for axis in (1, 0):
+                r = float(np.max(np.abs(tp[:, axis] - self.t_centre[axis]))) - 0.012
+                for sgn in (1.0, -1.0):
+                    off = np.zeros(2)
+                    off[axis] = sgn * r
+                    cands.append((off, axis))
+        else:  # LIBERO-Object: below the top (tall ones at 60 % of their height), anywhere along the free axis
             self.grasp_z = self.t_bottom + 0.6 * h if h > 0.08 else max(self.t_top - 0.035, self.t_bottom + 0.012)
-            others = [object_points(env, n) for n in env.env.objects_dict if n not in (target, place)]
-            self.offset, yaw = self._clear_grasp(tp, others)
-            self.r0 = _rot_z(yaw) @ self.r0
+            ext = tp[:, :2].max(0) - tp[:, :2].min(0)
+            for axis in (1, 0):
+                if ext[axis] > self.OPENING:
+                    continue
+                reach = max(0.0, ext[1 - axis] / 2 - 0.015)
+                for shift in (0.0, -reach / 2, reach / 2, -reach, reach):
+                    off = np.zeros(2)
+                    off[1 - axis] = shift
+                    cands.append((off, axis))
+        if not cands:
+            cands = [(np.zeros(2), 1)]
+        scored = [(self._clearance(self.t_centre + off, axis, obstacles) - 0.1 * float(np.abs(off).sum())
+                   * ("spatial" not in suite) - 0.001 * (axis == 0), i) for i, (off, axis) in enumerate(cands)]
+        best = cands[max(scored)[1]]
+        self.offset = best[0]
+        self.r0 = _rot_z(0.0 if best[1] == 1 else math.pi / 2) @ self.r0
+        near = obstacles[np.linalg.norm(obstacles[:, :2] - (self.t_centre + self.offset), axis=1) < 0.15]
+        self.safe_z = max(self.grasp_z + 0.10, float(near[:, 2].max()) + 0.07 if len(near) else 0.0)
         self.below = self.grasp_z - self.t_bottom  # how far the object hangs below the grasp point
 
     #: The hand's footprint around the grasp point: half-length along the fingers' closing axis, half-width.
@@ -133,35 +150,25 @@ class ScriptedExpert:
     #: Widest the open fingers take with a margin (m).
     OPENING = 0.07
 
-    def _clear_grasp(self, tp: FloatArray, others: list[FloatArray]) -> tuple[FloatArray, float]:
-        """Grasp offset from the target's centre and yaw (0: fingers close along world y, pi/2: along x)
-        whose hand footprint keeps the most clearance from the other objects above the fingers."""
-        ext = tp[:, :2].max(0) - tp[:, :2].min(0)
-        high = [o[o[:, 2] > self.grasp_z + 0.03, :2] for o in others]
-        obstacles = np.concatenate([o for o in high if len(o)]) if any(len(o) for o in high) else np.zeros((0, 2))
-        best: tuple[float, FloatArray, float] = (-np.inf, np.zeros(2), 0.0)
-        for yaw, close_axis in ((0.0, 1), (math.pi / 2, 0)):
-            if ext[close_axis] > self.OPENING:
+    def _points(self, name: str) -> FloatArray:
+        return object_points(self.env, name)
+
+    def _clearance(self, c: FloatArray, close_axis: int, obstacles: FloatArray) -> float:
+        """Smallest xy distance (negative: overlap) from obstacle points to the hand's footprint (points
+        above the fingers) and the fingers' (points at grasp height) around grasp point ``c``; capped at 3 cm."""
+        worst = 0.03
+        for (along, across), z_min in ((self.HAND, self.grasp_z + 0.03), ((0.05, 0.012), self.grasp_z - 0.015)):
+            pts = obstacles[obstacles[:, 2] > z_min, :2]
+            if not len(pts):
                 continue
-            free = 1 - close_axis  # the grasp may slide along the object's other axis
-            reach = max(0.0, ext[free] / 2 - 0.015)
-            for shift in (0.0, -reach / 2, reach / 2, -reach, reach):
-                off = np.zeros(2)
-                off[free] = shift
-                c = self.t_centre + off
-                if len(obstacles):
-                    d = np.abs(obstacles - c)
-                    half = np.array([self.HAND[1], self.HAND[1]])
-                    half[close_axis] = self.HAND[0]
-                    gap = np.maximum(d - half, 0.0)
-                    inside = np.all(d < half, axis=1)
-                    clear = float(np.min(np.where(inside, -np.min(half - d, axis=1), np.hypot(gap[:, 0], gap[:, 1]))))
-                else:
-                    clear = 1.0
-                score = min(clear, 0.03) - 0.1 * abs(shift) - 0.001 * (yaw > 0)
-                if score > best[0]:
-                    best = (score, off, yaw)
-        return best[1], best[2]
+            half = np.array([across, across])
+            half[close_axis] = along
+            d = np.abs(pts - c)
+            gap = np.maximum(d - half, 0.0)
+            inside = np.all(d < half, axis=1)
+            dist = np.where(inside, -np.min(half - d, axis=1), np.hypot(gap[:, 0], gap[:, 1]))
+            worst = min(worst, float(dist.min()))
+        return worst
 
     def _action(self, obs: dict[str, Any], goal: FloatArray, grip: float) -> list[float]:
         a = np.zeros(7)
@@ -179,7 +186,9 @@ class ScriptedExpert:
         pxy = self.p_centre + self.offset
         drop = self.p_top + self.below + (0.015 if "spatial" in self.suite else 0.03)
         return [
-            (lambda o: np.array([*gxy, self.grasp_z + 0.10]), -1.0, 0.012, 60),
+            (lambda o: np.array([*o["robot0_eef_pos"][:2], self.safe_z]), -1.0, 0.02, 30),
+            (lambda o: np.array([*gxy, self.safe_z]), -1.0, 0.015, 60),
+            (lambda o: np.array([*gxy, self.grasp_z + 0.05]), -1.0, 0.012, 40),
             (lambda o: g, -1.0, 0.006, 40),
             (lambda o: g, 1.0, 0.0, 12),
             (lambda o: np.array([*gxy, lift]), 1.0, 0.02, 50),
