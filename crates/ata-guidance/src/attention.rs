@@ -1,7 +1,7 @@
 use ndarray::ArrayViewD;
 
 use crate::frame::check_size;
-use crate::kernels;
+use crate::kernels::{self, SlotOrder};
 use crate::{GuidanceError, GuideOutcome, KernelPath, Mask, MaskOutcome, NotApplicable, RgbFrame};
 
 /// Below this population standard deviation a grid counts as constant.
@@ -164,7 +164,7 @@ fn bilinear_taps(src: usize, dst: usize) -> Vec<Tap> {
 }
 
 /// The fused rows' channel slots: per slot the pixel whose weight it holds (natural order, or
-/// the AVX-512 unpack order of [`kernels::slot_channel`]), the same for whole 64-slot blocks as
+/// an unpack order of [`SlotOrder`]), the same for whole 64-slot blocks (AVX-512) as
 /// a first pixel and offsets, and the per-pixel column taps with a padded scratch row.
 #[derive(Default)]
 struct SlotMap {
@@ -176,13 +176,11 @@ struct SlotMap {
 }
 
 impl SlotMap {
-    fn new(width: usize, unpacked: bool, col_taps: &(Vec<u32>, Vec<u32>, Vec<f32>)) -> Self {
+    fn new(width: usize, order: SlotOrder, col_taps: &(Vec<u32>, Vec<u32>, Vec<f32>)) -> Self {
         let n3 = width * 3;
-        let pixel: Vec<u32> = (0..n3)
-            .map(|j| (if unpacked { kernels::slot_channel(j, n3) } else { j } / 3) as u32)
-            .collect();
+        let pixel: Vec<u32> = (0..n3).map(|j| (order.channel(j, n3) / 3) as u32).collect();
         let (mut first, mut idx) = (Vec::new(), Vec::new());
-        if unpacked {
+        if order == SlotOrder::Unpack64 {
             for block in pixel.chunks_exact(64) {
                 let p0 = block.iter().copied().min().unwrap_or(0);
                 first.push(p0);
@@ -233,8 +231,8 @@ pub struct AttentionMasker {
     slots: SlotMap,
     /// The kernels this masker runs on.
     path: KernelPath,
-    /// The fused rows use the AVX-512 unpack order ([`kernels::slot_channel`]).
-    unpacked: bool,
+    /// The order of the fused rows' channel slots.
+    order: SlotOrder,
 }
 
 impl AttentionMasker {
@@ -266,7 +264,7 @@ impl AttentionMasker {
             scratch: Vec::new(),
             slots: SlotMap::default(),
             path,
-            unpacked: path == KernelPath::Avx512,
+            order: SlotOrder::of(path),
         }
     }
 
@@ -361,14 +359,14 @@ impl AttentionMasker {
         let key = (grid.rows, grid.cols, width, height);
         if self.key != key || self.slots.pixel.len() != n3 {
             self.set_taps(grid, width, height);
-            self.slots = SlotMap::new(width as usize, self.unpacked, &self.col_taps);
+            self.slots = SlotMap::new(width as usize, self.order, &self.col_taps);
         }
         self.rows3.resize(grid.rows * n3, 0);
         let m = &mut self.slots;
         let (i0, i1, t) = &m.taps;
         for (row, row3) in cells.chunks_exact(grid.cols).zip(self.rows3.chunks_exact_mut(n3)) {
             kernels::lerp_q15_row(self.path, &mut m.px[..width as usize], row, i0, i1, t);
-            kernels::spread_slots(self.path, row3, &m.px, &m.pixel, &m.first, &m.idx);
+            kernels::spread_slots(self.path, row3, &m.px, &m.pixel, &m.first, &m.idx, self.order);
         }
         let last = grid.rows - 1;
         self.diffs3.resize(self.rows3.len(), 0);
@@ -382,10 +380,8 @@ impl AttentionMasker {
             );
         }
         if self.bg_key != (bg, width) || self.bg_row.len() != n3 {
-            self.bg_row = (0..n3)
-                .map(|j| if self.unpacked { kernels::slot_channel(j, n3) } else { j })
-                .map(|c| i16::from(bg[c % 3]))
-                .collect();
+            self.bg_row =
+                (0..n3).map(|j| self.order.channel(j, n3)).map(|c| i16::from(bg[c % 3])).collect();
             self.bg_key = (bg, width);
         }
         Ok(())
@@ -397,7 +393,7 @@ impl AttentionMasker {
         let (y0, _, t) = self.row_taps[r];
         let t15 = (t * 32768.0).min(32767.0) as i16;
         let (a, d) = (&self.rows3[y0 * n3..][..n3], &self.diffs3[y0 * n3..][..n3]);
-        kernels::lerp_blend(self.path, dst, src, a, d, t15, &self.bg_row, self.unpacked);
+        kernels::lerp_blend(self.path, dst, src, a, d, t15, &self.bg_row, self.order);
     }
 
     /// Interpolates the normalised grid along rows into `self.rows` (`grid.rows x width`).
@@ -567,12 +563,15 @@ mod tests {
                 let mut in_place = src.clone();
                 masker.guide(&g, &mut in_place, bg).unwrap();
                 assert!(in_place.as_bytes() == &out[..], "{path}: in place");
-                let layout = !masker.unpacked;
-                let mut other_layout =
-                    AttentionMasker { unpacked: layout, ..AttentionMasker::on(path) };
-                let mut out2 = Vec::new();
-                other_layout.guide_into(&g, &src, bg, &mut out2).unwrap();
-                assert!(out2 == out, "{path}: {rows}x{cols} -> {w}x{h}: layouts disagree");
+                for order in [SlotOrder::Natural, SlotOrder::Unpack32, SlotOrder::Unpack64] {
+                    let mut other = AttentionMasker { order, ..AttentionMasker::on(path) };
+                    let mut out2 = Vec::new();
+                    other.guide_into(&g, &src, bg, &mut out2).unwrap();
+                    assert!(
+                        out2 == out,
+                        "{path} {order:?}: {rows}x{cols} -> {w}x{h}: orders disagree"
+                    );
+                }
                 match &first {
                     None => first = Some((path, out)),
                     Some((p0, out0)) => assert!(

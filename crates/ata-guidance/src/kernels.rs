@@ -315,25 +315,53 @@ fn cone_blend_portable(
     }
 }
 
-/// The channel (index into a row of `n` interleaved channels) held by slot `j` in the unpack
-/// order of the AVX-512 attention rows: within each whole 64-channel block, first the low and
-/// then the high 8 bytes of each 16-byte lane (the order of `vpunpcklbw` / `vpunpckhbw`); the
-/// remainder in natural order.
-pub(crate) fn slot_channel(j: usize, n: usize) -> usize {
-    if j >= n / 64 * 64 {
-        return j;
+/// The order of the channel slots of the fused attention rows' per-channel arrays. Natural,
+/// or per whole block of 32 (AVX2) or 64 (AVX-512) channels the order in which `vpunpcklbw` /
+/// `vpunpckhbw` widen them: first the low and then the high 8 bytes of each 16-byte lane; the
+/// channels after the last whole block in natural order. Pixels then need no cross-lane shuffle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum SlotOrder {
+    Natural,
+    Unpack32,
+    Unpack64,
+}
+
+impl SlotOrder {
+    /// The order the fused rows of `path` take.
+    pub(crate) fn of(path: KernelPath) -> Self {
+        match path {
+            KernelPath::Avx512 => SlotOrder::Unpack64,
+            KernelPath::Avx2 => SlotOrder::Unpack32,
+            KernelPath::Baseline => SlotOrder::Natural,
+        }
     }
-    let (block, q) = (j / 64, j % 64);
-    let (half, m) = (q / 32, q % 32);
-    64 * block + 16 * (m / 8) + 8 * half + m % 8
+
+    /// Channels per block (0: natural order).
+    pub(crate) fn block(self) -> usize {
+        match self {
+            SlotOrder::Natural => 0,
+            SlotOrder::Unpack32 => 32,
+            SlotOrder::Unpack64 => 64,
+        }
+    }
+
+    /// The channel (index into a row of `n` interleaved channels) held by slot `j`.
+    pub(crate) fn channel(self, j: usize, n: usize) -> usize {
+        let block = self.block();
+        if block == 0 || j >= n / block * block {
+            return j;
+        }
+        let (b, q) = (j / block, j % block);
+        let (half, m) = (q / (block / 2), q % (block / 2));
+        block * b + 16 * (m / 8) + 8 * half + m % 8
+    }
 }
 
 explicit_simd! {
     /// Attention guidance's fused row, Q15: per channel `w = a + round(d · t / 2¹⁵)` (`a` the
     /// weights of the grid row above, `d` the difference to the row below, `t` in Q15), then
     /// `dst = bg + round((src − bg) · w / 2¹⁵)`. `a`, `d` and `bg` have one entry per channel
-    /// slot, in the unpack order of [`slot_channel`] when `unpacked` (the AVX-512 path's layout),
-    /// else in natural order. Every path gives the same bytes.
+    /// slot in `order`. Every path gives the same bytes in every order.
     fn lerp_blend(
         dst: &mut [u8],
         src: &[u8],
@@ -341,28 +369,34 @@ explicit_simd! {
         d: &[i16],
         t: i16,
         bg: &[i16],
-        unpacked: bool,
+        order: SlotOrder,
     ) -> () {
         avx512: {
             let n = dst.len().min(src.len()).min(a.len()).min(d.len()).min(bg.len());
             let mut done = 0;
-            if unpacked {
+            if order == SlotOrder::Unpack64 {
                 done = crate::simd512::lerp_blend_unpacked(&mut dst[..n], src, a, d, t, bg);
             }
-            let (s, aa, dd, b) = (&src[done..n], &a[done..n], &d[done..n], &bg[done..n]);
-            done += crate::simd512::lerp_blend(&mut dst[done..n], s, aa, dd, t, b);
-            lerp_blend_rest(dst, src, a, d, t, bg, unpacked, done)
+            if order != SlotOrder::Unpack32 {
+                let (s, aa, dd, b) = (&src[done..n], &a[done..n], &d[done..n], &bg[done..n]);
+                done += crate::simd512::lerp_blend(&mut dst[done..n], s, aa, dd, t, b);
+            }
+            lerp_blend_rest(dst, src, a, d, t, bg, order, done)
         },
         avx2: {
-            let done = if unpacked { 0 } else { crate::simd256::lerp_blend(dst, src, a, d, t, bg) };
-            lerp_blend_rest(dst, src, a, d, t, bg, unpacked, done)
+            let done = match order {
+                SlotOrder::Unpack32 => crate::simd256::lerp_blend_unpacked(dst, src, a, d, t, bg),
+                SlotOrder::Natural => crate::simd256::lerp_blend(dst, src, a, d, t, bg),
+                SlotOrder::Unpack64 => 0,
+            };
+            lerp_blend_rest(dst, src, a, d, t, bg, order, done)
         },
-        baseline: lerp_blend_rest(dst, src, a, d, t, bg, unpacked, 0),
+        baseline: lerp_blend_rest(dst, src, a, d, t, bg, order, 0),
     }
 }
 
-/// The channels of [`lerp_blend`] from `done` on (natural order there), or all of them in slot
-/// order when `unpacked` and nothing was done.
+/// The channels of [`lerp_blend`] from `done` on: natural order there once the whole blocks of
+/// `order` are done, else all of them in slot order.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn lerp_blend_rest(
@@ -372,14 +406,15 @@ fn lerp_blend_rest(
     d: &[i16],
     t: i16,
     bg: &[i16],
-    unpacked: bool,
+    order: SlotOrder,
     done: usize,
 ) {
     let n = dst.len().min(src.len()).min(a.len()).min(d.len()).min(bg.len());
     let (dst, src, a, d, bg) = (&mut dst[..n], &src[..n], &a[..n], &d[..n], &bg[..n]);
-    if unpacked && done == 0 {
+    let block = order.block();
+    if block > 0 && done < n / block * block {
         for j in 0..n {
-            let c = slot_channel(j, n);
+            let c = order.channel(j, n);
             dst[c] = blend_hrs(src[c], a[j] + mulhrs(d[j], t), bg[j]);
         }
         return;
@@ -392,27 +427,32 @@ fn lerp_blend_rest(
 explicit_simd! {
     /// Per-pixel weights spread over the channel slots of a row: `out[j] = px[slot_pixel[j]]`.
     /// `first` / `idx` describe the whole 64-slot blocks for the AVX-512 path (see
-    /// `simd512::spread_blocks`; empty to skip it); the AVX2 path takes slots in natural order.
-    /// `px` has 32 entries of padding.
+    /// `simd512::spread_blocks`; empty to skip it); the AVX2 path spreads natural and
+    /// [`SlotOrder::Unpack32`] rows itself. `px` has 32 entries of padding.
     fn spread_slots(
         out: &mut [i16],
         px: &[i16],
         slot_pixel: &[u32],
         first: &[u32],
         idx: &[i16],
+        order: SlotOrder,
     ) -> () {
         avx512: {
+            let _ = order;
             let done = crate::simd512::spread_blocks(out, px, first, idx);
             spread_slots_rest(out, px, slot_pixel, done)
         },
         avx2: {
-            let _ = idx;
-            let natural = first.is_empty();
-            let done = if natural { crate::simd256::spread3(out, px) } else { 0 };
+            let _ = (first, idx);
+            let done = match order {
+                SlotOrder::Natural => crate::simd256::spread3(out, px),
+                SlotOrder::Unpack32 => crate::simd256::spread_unpacked(out, px),
+                SlotOrder::Unpack64 => 0,
+            };
             spread_slots_rest(out, px, slot_pixel, done)
         },
         baseline: {
-            let _ = (first, idx);
+            let _ = (first, idx, order);
             spread_slots_rest(out, px, slot_pixel, 0)
         },
     }
@@ -527,13 +567,17 @@ mod tests {
 
     #[test]
     fn unpack_order_is_a_permutation() {
-        for n in [1, 63, 64, 65, 192, 672, 700] {
-            let mut seen: Vec<usize> = (0..n).map(|j| slot_channel(j, n)).collect();
-            seen.sort_unstable();
-            assert_eq!(seen, (0..n).collect::<Vec<_>>(), "{n}");
+        for order in [SlotOrder::Natural, SlotOrder::Unpack32, SlotOrder::Unpack64] {
+            for n in [1, 31, 32, 33, 63, 64, 65, 96, 192, 672, 700] {
+                let mut seen: Vec<usize> = (0..n).map(|j| order.channel(j, n)).collect();
+                seen.sort_unstable();
+                assert_eq!(seen, (0..n).collect::<Vec<_>>(), "{order:?} {n}");
+            }
         }
-        assert_eq!(slot_channel(8, 64), 16);
-        assert_eq!(slot_channel(32, 64), 8);
+        assert_eq!(SlotOrder::Unpack64.channel(8, 64), 16);
+        assert_eq!(SlotOrder::Unpack64.channel(32, 64), 8);
+        assert_eq!(SlotOrder::Unpack32.channel(8, 32), 16);
+        assert_eq!(SlotOrder::Unpack32.channel(16, 32), 8);
     }
 
     #[test]

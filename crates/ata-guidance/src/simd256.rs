@@ -3,9 +3,11 @@
 //! AVX2 clones of the dispatchers in `kernels`, so every call site has these target features (no
 //! `unsafe`: loads and stores go through `bytemuck`, the intrinsics are register-only).
 //!
-//! Channels stay in natural order: bytes are widened with `vpmovzxbw` and narrowed with
-//! `vpackuswb` + `vpermq`. Per-pixel weights reach the three channels of their pixel through
-//! in-lane byte shuffles (`vpshufb`) of a 16-pixel register, AVX2 having no `vpermw`.
+//! The fused rows widen bytes with `vpunpck{l,h}bw` and narrow them with `vpackuswb`, which undo
+//! each other per 128-bit lane, so their per-channel arrays are in the unpack order of
+//! `kernels::SlotOrder::Unpack32` (the natural-order kernels widen with `vpmovzxbw` and narrow
+//! with `vpackuswb` + `vpermq`). Per-pixel weights reach the three channels of their pixel
+//! through in-lane byte shuffles (`vpshufb`), AVX2 having no `vpermw`.
 
 use std::arch::x86_64::{
     __m128i, __m256, __m256i, _mm256_add_epi16, _mm256_add_ps, _mm256_blendv_ps,
@@ -14,7 +16,8 @@ use std::arch::x86_64::{
     _mm256_mul_ps, _mm256_mulhrs_epi16, _mm256_packs_epi32, _mm256_packus_epi16,
     _mm256_permute2x128_si256, _mm256_permute4x64_epi64, _mm256_permutevar8x32_ps, _mm256_rsqrt_ps,
     _mm256_set1_epi16, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_si256,
-    _mm256_shuffle_epi8, _mm256_sub_epi16, _mm256_sub_ps,
+    _mm256_shuffle_epi8, _mm256_sub_epi16, _mm256_sub_ps, _mm256_unpackhi_epi8,
+    _mm256_unpacklo_epi8,
 };
 
 use crate::kernels::{ConeWeights, PIXELS_PER_BLOCK};
@@ -89,6 +92,41 @@ const SPREAD: [[i8; 32]; 3] = {
     t
 };
 
+/// `vpshufb` tables of the cone kernel: for each 32-channel group `g` of a 32-pixel block and
+/// each half (`vpunpcklbw`: channels `32g + 16L + e`, `vpunpckhbw`: `32g + 16L + 8 + e` in lane
+/// `L`, element `e`), the bytes of pixel `c / 3` within the source register's lane. The sources
+/// (lane bases in pixels) are lane 0 of the first 16 weights broadcast (0, 0), those weights
+/// (0, 8), their lane 1 with lane 0 of the next 16 (8, 16) twice, the next 16 (16, 24) and their
+/// lane 1 broadcast (24, 24).
+const CONE_SPREAD: [[i8; 32]; 6] = {
+    let bases = [[0, 0], [0, 8], [8, 16], [8, 16], [16, 24], [24, 24]];
+    let mut t = [[0i8; 32]; 6];
+    let mut k = 0;
+    while k < 6 {
+        let (g, part) = (k / 2, k % 2);
+        let mut lane = 0;
+        while lane < 2 {
+            let mut e = 0;
+            while e < 8 {
+                let channel = 32 * g + 16 * lane + 8 * part + e;
+                let at = channel / 3 - bases[k][lane];
+                t[k][16 * lane + 2 * e] = (2 * at) as i8;
+                t[k][16 * lane + 2 * e + 1] = (2 * at + 1) as i8;
+                e += 1;
+            }
+            lane += 1;
+        }
+        k += 1;
+    }
+    t
+};
+
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn cone_tables() -> [__m256i; 6] {
+    CONE_SPREAD.map(|t| bytemuck::pod_read_unaligned(bytemuck::cast_slice(&t)))
+}
+
 /// The three registers of channel weights (48 channels) of 16 pixel weights in natural order.
 #[inline]
 #[target_feature(enable = "avx2,fma")]
@@ -113,29 +151,29 @@ struct ConeConsts {
     /// `du · scale`.
     du: __m256,
     offset: __m256,
-    one: __m256,
     half: __m256,
     three_halves: __m256,
 }
 
-/// Cone weights of 8 pixels in i32 lanes: `round(min(ψ · scale + offset, one))`. `rsqrt`'s
-/// 12-bit estimate takes one Newton step (relative error ≈ 3e-7), narrow cones a second one;
-/// the `min` keeps the conversion from overflowing (NaN, at the base pixel, becomes `one` and
-/// is patched by the caller). Negative weights are clamped to 0 after the pack.
+/// Cone weights of 8 pixels in i32 lanes: `round(ψ · scale + offset)`. `rsqrt`'s 12-bit
+/// estimate takes one Newton step (relative error ≈ 3e-7), narrow cones a second one. The
+/// weight is at most `32768` plus rounding (the pack saturates it to 32767); a conversion that
+/// overflows gives `i32::MIN`, only for very negative weights, which like all negative ones the
+/// caller clamps to 0 after the pack. NaN (the base pixel) also converts to `i32::MIN`; the
+/// caller patches that pixel.
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 fn cone_q15<const NARROW: bool>(dx: __m256, dy2: __m256, dy_dv: __m256, c: &ConeConsts) -> __m256i {
     let n2 = _mm256_fmadd_ps(dx, dx, dy2);
     let dot = _mm256_fmadd_ps(dx, c.du, dy_dv);
-    let newton = |r: __m256| {
-        let t = _mm256_mul_ps(_mm256_mul_ps(n2, r), r);
-        _mm256_mul_ps(r, _mm256_fnmadd_ps(t, c.half, c.three_halves))
-    };
-    let mut r = newton(_mm256_rsqrt_ps(n2));
+    let mut r = _mm256_rsqrt_ps(n2);
     if NARROW {
-        r = newton(r);
+        let t = _mm256_mul_ps(_mm256_mul_ps(n2, r), r);
+        r = _mm256_mul_ps(r, _mm256_fnmadd_ps(t, c.half, c.three_halves));
     }
-    _mm256_cvtps_epi32(_mm256_min_ps(_mm256_fmadd_ps(dot, r, c.offset), c.one))
+    // The (last) Newton step folded into the weight: dot · r · (1.5 − 0.5 · n2 · r²).
+    let h = _mm256_fnmadd_ps(_mm256_mul_ps(n2, _mm256_mul_ps(r, r)), c.half, c.three_halves);
+    _mm256_cvtps_epi32(_mm256_fmadd_ps(_mm256_mul_ps(dot, r), h, c.offset))
 }
 
 /// Fused cone + blend over whole pixels, as `simd512::cone_blend`: `dst = blend(src, cone
@@ -172,31 +210,36 @@ fn cone_blend_impl<const NARROW: bool>(
     let c = ConeConsts {
         du: _mm256_set1_ps(p.du * p.scale),
         offset: _mm256_set1_ps(p.offset),
-        one: _mm256_set1_ps(p.one),
         half: _mm256_set1_ps(0.5),
         three_halves: _mm256_set1_ps(1.5),
     };
     let (dy2, dy_dv) = (_mm256_set1_ps(dy * dy), _mm256_set1_ps(dy * (p.dv * p.scale)));
     let zero = _mm256_setzero_si256();
-    let tables = spread_tables();
-    let flat: &[i16] = bytemuck::cast_slice(bg);
-    let bgv: [__m256i; 6] = std::array::from_fn(|k| load_epi16(&flat[16 * k..]));
+    let tables = cone_tables();
+    // The background in the unpack order of each 32-channel group (bytes widened the same way).
+    let bg_bytes: [u8; 96] = std::array::from_fn(|i| bg[i / 32][i % 32] as u8);
+    let bgv: [[__m256i; 2]; 3] = std::array::from_fn(|g| {
+        let x: __m256i = bytemuck::pod_read_unaligned(&bg_bytes[32 * g..32 * g + 32]);
+        [_mm256_unpacklo_epi8(x, zero), _mm256_unpackhi_epi8(x, zero)]
+    });
     let block = |d: &mut [u8], s: &[u8], dx: &[f32]| {
         let w: [__m256i; 4] =
             std::array::from_fn(|q| cone_q15::<NARROW>(load_ps(&dx[8 * q..]), dy2, dy_dv, &c));
-        let mut y = [zero; 6];
-        for half in 0..2 {
-            // Saturating pack (> 32767 becomes 32767), back in pixel order, negatives to 0.
-            let packed = _mm256_packs_epi32(w[2 * half], w[2 * half + 1]);
-            let wh = _mm256_max_epi16(_mm256_permute4x64_epi64::<0xD8>(packed), zero);
-            for (k, wk) in spread48(wh, &tables).into_iter().enumerate() {
-                let (at, b) = (48 * half + 16 * k, bgv[3 * half + k]);
-                let x = _mm256_sub_epi16(load_u8x16(&s[at..]), b);
-                y[3 * half + k] = _mm256_add_epi16(_mm256_mulhrs_epi16(x, wk), b);
-            }
-        }
-        for (pair, out) in y.chunks_exact(2).zip(d.chunks_exact_mut(32)) {
-            store_u8x32(out, pair[0], pair[1]);
+        // Saturating pack (> 32767 becomes 32767), back in pixel order, negatives to 0.
+        let order = |a: __m256i, b: __m256i| {
+            _mm256_max_epi16(_mm256_permute4x64_epi64::<0xD8>(_mm256_packs_epi32(a, b)), zero)
+        };
+        let sources = cone_sources(order(w[0], w[1]), order(w[2], w[3]));
+        for g in 0..3 {
+            let px: __m256i = bytemuck::pod_read_unaligned(&s[32 * g..32 * g + 32]);
+            let halves = [_mm256_unpacklo_epi8(px, zero), _mm256_unpackhi_epi8(px, zero)];
+            let y: [__m256i; 2] = std::array::from_fn(|part| {
+                let wk = _mm256_shuffle_epi8(sources[g][part], tables[2 * g + part]);
+                let b = bgv[g][part];
+                _mm256_add_epi16(_mm256_mulhrs_epi16(_mm256_sub_epi16(halves[part], b), wk), b)
+            });
+            let out = _mm256_packus_epi16(y[0], y[1]);
+            d[32 * g..32 * g + 32].copy_from_slice(bytemuck::bytes_of(&out));
         }
     };
     let whole = n / PIXELS_PER_BLOCK * PIXELS_PER_BLOCK;
@@ -319,4 +362,92 @@ pub(crate) fn spread3(out: &mut [i16], px: &[i16]) -> usize {
         }
     }
     48 * blocks
+}
+
+/// [`lerp_blend`] over whole 32-channel blocks stored in [`crate::kernels::SlotOrder::Unpack32`]
+/// order: the pixels are widened with `vpunpck{l,h}bw` and narrowed with `vpackuswb`, which undo
+/// each other per lane, so no cross-lane shuffle is needed. The background repeats every 96
+/// channels: over whole 96-channel blocks it stays in registers. Returns how many channels were
+/// done.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn lerp_blend_unpacked(
+    dst: &mut [u8],
+    src: &[u8],
+    a: &[i16],
+    d: &[i16],
+    t: i16,
+    bg: &[i16],
+) -> usize {
+    let n = dst.len().min(src.len()).min(a.len()).min(d.len()).min(bg.len());
+    let (tv, zero) = (_mm256_set1_epi16(t), _mm256_setzero_si256());
+    // One 32-channel group: `a`, `d` and `bgv` hold its two halves in slot order.
+    let group = |o: &mut [u8], s: &[u8], a: &[i16], d: &[i16], bgv: [__m256i; 2]| {
+        let px: __m256i = bytemuck::pod_read_unaligned(&s[..32]);
+        let halves = [_mm256_unpacklo_epi8(px, zero), _mm256_unpackhi_epi8(px, zero)];
+        let y: [__m256i; 2] = std::array::from_fn(|h| {
+            let at = 16 * h;
+            let w = _mm256_add_epi16(
+                load_epi16(&a[at..]),
+                _mm256_mulhrs_epi16(load_epi16(&d[at..]), tv),
+            );
+            let b = bgv[h];
+            _mm256_add_epi16(_mm256_mulhrs_epi16(_mm256_sub_epi16(halves[h], b), w), b)
+        });
+        let out = _mm256_packus_epi16(y[0], y[1]);
+        o[..32].copy_from_slice(bytemuck::bytes_of(&out));
+    };
+    let whole96 = n / 96 * 96;
+    if whole96 > 0 {
+        let bgv: [[__m256i; 2]; 3] =
+            std::array::from_fn(|g| [load_epi16(&bg[32 * g..]), load_epi16(&bg[32 * g + 16..])]);
+        for (((o, s), a), d) in dst[..whole96]
+            .chunks_exact_mut(96)
+            .zip(src[..whole96].chunks_exact(96))
+            .zip(a[..whole96].chunks_exact(96))
+            .zip(d[..whole96].chunks_exact(96))
+        {
+            for (g, b) in bgv.iter().enumerate() {
+                let r = 32 * g..32 * g + 32;
+                group(&mut o[r.clone()], &s[r.clone()], &a[r.clone()], &d[r], *b);
+            }
+        }
+    }
+    let whole32 = n / 32 * 32;
+    for at in (whole96..whole32).step_by(32) {
+        let r = at..at + 32;
+        let bgv = [load_epi16(&bg[at..]), load_epi16(&bg[at + 16..])];
+        group(&mut dst[r.clone()], &src[r.clone()], &a[r.clone()], &d[r], bgv);
+    }
+    whole32
+}
+
+/// Per-pixel Q15 weights spread over the channels of their pixels in
+/// [`crate::kernels::SlotOrder::Unpack32`] order, 96 channel slots (32 pixels) at a time with the
+/// cone kernel's tables. Whole 96-slot blocks only, while `px` holds the 32 pixels of the block;
+/// returns how many slots were done.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn spread_unpacked(out: &mut [i16], px: &[i16]) -> usize {
+    let tables = cone_tables();
+    let blocks = (out.len() / 96).min(px.len() / 32);
+    for (o, p) in out.chunks_exact_mut(96).zip(px.chunks_exact(32)).take(blocks) {
+        let (w0, w1) = (load_epi16(&p[..16]), load_epi16(&p[16..]));
+        let sources = cone_sources(w0, w1);
+        for (k, table) in tables.iter().enumerate() {
+            store_epi16(&mut o[16 * k..], _mm256_shuffle_epi8(sources[k / 2][k % 2], *table));
+        }
+    }
+    96 * blocks
+}
+
+/// The registers [`CONE_SPREAD`]'s tables read, per 32-channel group and half, from the weights
+/// of 32 pixels in natural order (`w0`: pixels 0..16, `w1`: 16..32).
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn cone_sources(w0: __m256i, w1: __m256i) -> [[__m256i; 2]; 3] {
+    let x = _mm256_permute2x128_si256::<0x21>(w0, w1);
+    [
+        [_mm256_permute2x128_si256::<0x00>(w0, w0), w0],
+        [x, x],
+        [w1, _mm256_permute2x128_si256::<0x11>(w1, w1)],
+    ]
 }
