@@ -182,6 +182,36 @@ def cone_vs_ata(ata_bin: Path, image: npt.NDArray[np.uint8], scene: dict[str, An
     return float(np.max(np.abs(got.astype(np.float64) - np.asarray(want, dtype=np.float64))))
 
 
+def picture(env: Any, rows: list[PointError], resolution: int, scale: int = 4) -> npt.NDArray[np.uint8]:
+    """The agentview model frame (``img[::-1, ::-1]``) with each point's segmentation centroid (white),
+    its projection with ``flip_h`` (green) and with ``rot180`` (red); the action cone (ata's numpy
+    reference) of the eef under each, beside it."""
+    from ata_sim.report import load_reference
+    from PIL import Image, ImageDraw
+
+    obs = env.env._get_observations()
+    img = np.ascontiguousarray(obs["agentview_image"][::-1, ::-1])
+    big = Image.fromarray(img).resize((resolution * scale,) * 2, Image.Resampling.NEAREST)
+    d = ImageDraw.Draw(big)
+    pts = [r for r in rows if r.camera == "agentview" and r.frame == "model"]
+    for r in pts:
+        x, y = (r.centroid_u + 0.5) * scale, (r.centroid_v + 0.5) * scale
+        if r.transform == "flip_h":
+            d.ellipse([x - 6, y - 6, x + 6, y + 6], outline=(255, 255, 255), width=2)
+        colour = {"flip_h": (0, 220, 0), "rot180": (230, 0, 0)}.get(r.transform)
+        if colour is not None:
+            u, v = (r.u + 0.5) * scale, (r.v + 0.5) * scale
+            d.line([u - 7, v, u + 7, v], fill=colour, width=3)
+            d.line([u, v - 7, u, v + 7], fill=colour, width=3)
+    ref = load_reference(REPO)
+    cones = []
+    for tr in ("flip_h", "rot180"):
+        m = ref.guide_with_action(img, eef_scene(camera_model(env, "agentview", resolution, resolution, tr), obs))
+        cones.append(np.kron(np.asarray(m.image), np.ones((scale, scale, 1), np.uint8)))
+    sep = np.full((resolution * scale, 8, 3), 255, np.uint8)
+    return np.concatenate([np.asarray(big), sep, cones[0], sep, cones[1]], axis=1)
+
+
 def summarise(rows: list[PointError]) -> str:
     """Markdown: median / max error (px) and points per camera, frame and transform."""
     lines = ["| camera | frame sent | image_transform | points | median px | max px | |", "|" + "---|" * 7]
@@ -207,11 +237,15 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     rows: list[PointError] = []
     extra: list[str] = []
+    pic: npt.NDArray[np.uint8] | None = None
     for t in (int(x) for x in args.tasks.split(",")):
         task = load_task(args.suite, t)
         env = make_env(task, args.resolution)
         for i in (int(x) for x in args.inits.split(",")):
-            rows += check_task(task, i, args.resolution, args.min_pixels, env)
+            new = check_task(task, i, args.resolution, args.min_pixels, env)
+            rows += new
+            if pic is None and args.out is not None:
+                pic = picture(env, new, args.resolution)
             pts = [p for p, _ in point_geoms(env).values()]
             extra.append(f"{args.suite} task {t} init {i}: CameraModel vs numpy reference, max "
                          f"{reference_agrees(env, args.resolution, pts):.2e} px")
@@ -231,6 +265,10 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "camera_check.md").write_text(table + "\n" + "\n".join(extra) + "\n")
         (args.out / "camera_check.json").write_text(json.dumps([asdict(r) for r in rows], indent=0))
+        if pic is not None:
+            from PIL import Image
+
+            Image.fromarray(pic).save(args.out / "camera_check.png")
     return 0
 
 

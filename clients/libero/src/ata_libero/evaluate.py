@@ -218,6 +218,9 @@ class GrpcPolicy:
         self._cm = client.episode(**overrides)
         self.ep = self._cm.__enter__()
         self.id: str = self.ep.id
+        g = self.ep.guidance
+        self.guidance = {"attention_freq": g.attention_freq, "layer": g.layer, "action_step": g.action_step,
+                         "blur": g.blur}
 
     def act(self, o: dict[str, Any], instruction: str) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
         """The chunk and what guidance did on this call."""
@@ -247,6 +250,7 @@ class OpenpiPolicy:
         host, _, port = address.rpartition(":")
         self.policy = WebsocketClientPolicy(host=host, port=int(port))
         self.id = str(self.policy.get_server_metadata().get("episode_id", ""))
+        self.guidance: dict[str, Any] = {}
 
     def act(self, o: dict[str, Any], instruction: str) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
         """The chunk and what guidance did on this call (the reply's ``ata`` dict)."""
@@ -307,7 +311,7 @@ def run_episode(env: Any, task: LiberoTask, init: int, policy: Any, sizes: dict[
     return {"suite": task.suite, "task_id": task.task_id, "task": task.name, "init": init, "success": success,
             "calls": calls, "env_steps": steps, "attention_applied": att, "action_applied": act,
             "blur_applied": blur, "fail_open": fail_open, "errors": int(bool(error)), "error": error,
-            "wall_s": time.monotonic() - t0, "log": log, "frames": frames}
+            "wall_s": time.monotonic() - t0, "guidance": policy.guidance, "log": log, "frames": frames}
 
 
 def picture(frames: list[dict[str, Any]], scale: int = 2) -> npt.NDArray[np.uint8] | None:
@@ -453,10 +457,13 @@ def main(argv: list[str] | None = None) -> int:
         for arm in arms:
             rs = [r for r in results if r["suite"] == suite and r["arm"] == arm]
             ov = arm_overrides(arm, presets[suite], 0)
-            freq, i_act = ov.get("attention_freq", "preset"), ov.get("action_step", "preset")
-            settings = {"attention_freq": "-" if freq == "never" else freq, "layer": args.layer or "preset",
-                        "action_step": "-" if i_act == -1 else i_act,
-                        "blur": str(ov.get("blur", "-")).replace(":0", "")}
+            g = {**ov, **(rs[0]["guidance"] if rs else {})}  # the server's resolved guidance (gRPC)
+            freq, i_act = g.get("attention_freq", "preset"), g.get("action_step", "preset")
+            blur = str(g.get("blur", "never"))
+            settings = {"attention_freq": "-" if freq == "never" else freq,
+                        "layer": g.get("layer", "preset") if freq != "never" else "-",
+                        "action_step": "-" if isinstance(i_act, int) and i_act < 0 else i_act,
+                        "blur": "-" if blur == "never" else blur.rsplit(":", 1)[0] if blur.count(":") == 2 else blur}
             rows.append(ArmResult(suite, arm, settings, [r["seed"] for r in rs], [r["success"] for r in rs],
                                   [r["calls"] for r in rs], [r["attention_applied"] for r in rs],
                                   [r["action_applied"] for r in rs], sum(r["fail_open"] for r in rs),
