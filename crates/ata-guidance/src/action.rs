@@ -7,7 +7,6 @@ use crate::kernels;
 use crate::{
     EefPose, GuidanceError, GuideOutcome, Mask, MaskOutcome, NotApplicable, PinholeCamera, RgbFrame,
 };
-use multiversion::multiversion;
 
 /// Projected directions shorter than this many pixels are degenerate.
 const MIN_DIRECTION_PX: f64 = 1e-6;
@@ -149,10 +148,12 @@ pub fn action_guide(
         Err(reason) => return Ok(GuideOutcome::NotApplicable(reason)),
     };
     let rows = ConeRows::new(KernelPath::current(), &projection, cone.alpha_deg, width, height, bg);
-    let mut scratch = vec![0u8; width as usize * 3];
-    for (r, px) in frame.as_bytes_mut().chunks_exact_mut(width as usize * 3).enumerate() {
-        scratch.copy_from_slice(px);
-        rows.guide_row(r, &scratch, px);
+    let chunk = width as usize * 3 * crate::frame::IN_PLACE_ROWS;
+    let mut scratch = Vec::with_capacity(chunk);
+    for (i, px) in frame.as_bytes_mut().chunks_mut(chunk).enumerate() {
+        scratch.clear();
+        scratch.extend_from_slice(px);
+        rows.guide_rows(i * crate::frame::IN_PLACE_ROWS, &scratch, px);
     }
     Ok(GuideOutcome::Applied)
 }
@@ -179,12 +180,7 @@ pub fn action_guide_into(
     };
     out.resize(frame.as_bytes().len(), 0);
     let rows = ConeRows::new(KernelPath::current(), &projection, cone.alpha_deg, width, height, bg);
-    let n3 = width as usize * 3;
-    for (r, (dst, src)) in
-        out.chunks_exact_mut(n3).zip(frame.as_bytes().chunks_exact(n3)).enumerate()
-    {
-        rows.guide_row(r, src, dst);
-    }
+    rows.guide_rows(0, frame.as_bytes(), out);
     Ok(GuideOutcome::Applied)
 }
 
@@ -216,7 +212,7 @@ impl ConeRows {
         let (du, dv) = raster.direction;
         let cone_spans = ConeSpans::new(p, alpha_deg, width);
         let mut spans = vec![(0, 0); height as usize];
-        cone_spans.rows(&mut spans);
+        cone_spans.rows(path, &mut spans);
         let (c, r) = (p.base.0.round(), p.base.1.round());
         let base_pixel = (c >= 0.0 && r >= 0.0 && c < f64::from(width) && r < f64::from(height))
             .then(|| {
@@ -235,32 +231,28 @@ impl ConeRows {
         }
     }
 
-    /// `dst` = row `r` of `src` guided; both are one row of interleaved channels.
-    fn guide_row(&self, r: usize, src: &[u8], dst: &mut [u8]) {
-        let dy = (r as f64 - self.raster.base_row) as f32;
-        let (a, b) = self.spans[r];
-        let (a, b, w) = (a as usize, b as usize, self.raster.dxs.len());
-        let cone = |dst: &mut [u8], lo: usize, hi: usize| {
-            if lo < hi {
-                let (d, s) = (&mut dst[3 * lo..3 * hi], &src[3 * lo..3 * hi]);
-                let (dxs, bg) = (&self.raster.dxs[lo..hi], &self.bg96);
-                kernels::cone_blend(self.raster.path, d, s, dxs, dy, &self.weights, bg);
-            }
+    /// `dst` = the rows of `src` from row `first` on, guided; both hold whole rows of
+    /// interleaved channels.
+    fn guide_rows(&self, first: usize, src: &[u8], dst: &mut [u8]) {
+        let frame = kernels::ConeFrame {
+            dxs: &self.raster.dxs,
+            base_row: self.raster.base_row,
+            spans: self.spans.get(first..).unwrap_or_default(),
+            first_row: first,
+            inner_is_cone: self.inner_is_cone,
+            weights: &self.weights,
+            bg96: &self.bg96,
+            bg_row: &self.bg_row,
         };
-        if self.inner_is_cone {
-            cone(dst, a, b);
-            dst[..3 * a].copy_from_slice(&self.bg_row[..3 * a]);
-            dst[3 * b..].copy_from_slice(&self.bg_row[3 * b..]);
-        } else {
-            cone(dst, 0, a);
-            cone(dst, b, w);
-            dst[3 * a..3 * b].copy_from_slice(&self.bg_row[3 * a..3 * b]);
-        }
+        kernels::cone_blend_rows(self.raster.path, &frame, src, dst);
+        let n3 = self.bg_row.len();
         if let Some((br, bc)) = self.base_pixel
-            && br == r
+            && br >= first
+            && (br - first + 1) * n3 <= dst.len().min(src.len())
         {
             // M = 1: the pixel itself.
-            dst[3 * bc..3 * bc + 3].copy_from_slice(&src[3 * bc..3 * bc + 3]);
+            let at = (br - first) * n3 + 3 * bc;
+            dst[at..at + 3].copy_from_slice(&src[at..at + 3]);
         }
     }
 }
@@ -308,35 +300,8 @@ impl ConeSpans {
     }
 
     /// Per row `r` of `out`, `(a, b)`: columns `[a, b)` are the inner span.
-    fn rows(&self, out: &mut [(u32, u32)]) {
-        span_rows(out, &self.planes, self.base, self.width as f64);
-    }
-}
-
-/// [`ConeSpans::rows`]: for row `r` and `dy = r − v0`, each plane `k · dx + c · dy ≥ t` bounds
-/// `dx` from below (`k > 0`) or above (`k < 0`), or keeps / empties the whole row (`k = 0`).
-#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn span_rows(out: &mut [(u32, u32)], planes: &[(f64, f64, f64); 2], base: (f64, f64), w: f64) {
-    // Per plane, the bound on dx as `p + q · dy` and its side `s` (+1 lower, −1 upper), or for
-    // k = 0 (`s = 0`) the row test `q · dy ≥ p`: no division in the loop.
-    let bounds =
-        planes.map(|(k, c, t)| if k != 0.0 { (t / k, -c / k, k.signum()) } else { (t, c, 0.0) });
-    for (r, span) in out.iter_mut().enumerate() {
-        let dy = r as f64 - base.1;
-        let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
-        for &(p, q, s) in &bounds {
-            if s > 0.0 {
-                lo = lo.max(p + q * dy);
-            } else if s < 0.0 {
-                hi = hi.min(p + q * dy);
-            } else if q * dy < p {
-                (lo, hi) = (f64::INFINITY, f64::NEG_INFINITY);
-            }
-        }
-        // Columns c with lo ≤ c − u0 ≤ hi; NaN-free since the planes are finite.
-        let a = (lo + base.0).ceil().clamp(0.0, w);
-        let b = ((hi + base.0).floor() + 1.0).clamp(0.0, w);
-        *span = (a as u32, b.max(a) as u32);
+    fn rows(&self, path: KernelPath, out: &mut [(u32, u32)]) {
+        kernels::span_rows(path, out, &self.planes, self.base, self.width as f64);
     }
 }
 

@@ -44,11 +44,17 @@ fn guided(
     bg: [u8; 3],
 ) -> Vec<u8> {
     let rows = ConeRows::new(path, p, alpha_deg, frame.width(), frame.height(), bg);
-    let n3 = frame.width() as usize * 3;
     let mut out = vec![0u8; frame.as_bytes().len()];
-    for (r, (d, s)) in out.chunks_exact_mut(n3).zip(frame.as_bytes().chunks_exact(n3)).enumerate() {
-        rows.guide_row(r, s, d);
+    rows.guide_rows(0, frame.as_bytes(), &mut out);
+    // Row by row (as the in-place path runs) gives the same bytes.
+    let n3 = frame.width() as usize * 3;
+    let mut by_row = vec![0u8; out.len()];
+    for (r, (d, s)) in
+        by_row.chunks_exact_mut(n3).zip(frame.as_bytes().chunks_exact(n3)).enumerate()
+    {
+        rows.guide_rows(r, s, d);
     }
+    assert!(by_row == out, "{path}: row by row differs from the whole frame");
     out
 }
 
@@ -105,7 +111,7 @@ fn fused_cone_is_the_rounded_exact_blend() {
         }
         let spans = ConeSpans::new(&p, alpha, w);
         let mut rows = vec![(0, 0); h as usize];
-        spans.rows(&mut rows);
+        spans.rows(KernelPath::Baseline, &mut rows);
         filled_somewhere |=
             rows.iter().any(|&(a, b)| if spans.inner_is_cone { a > 0 || b < w } else { a < b });
     }

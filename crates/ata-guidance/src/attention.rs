@@ -310,10 +310,11 @@ impl AttentionMasker {
         }
         let n3 = frame.width() as usize * 3;
         let mut scratch = std::mem::take(&mut self.scratch);
-        scratch.resize(n3, 0);
-        for (r, px) in frame.as_bytes_mut().chunks_exact_mut(n3).enumerate() {
-            scratch.copy_from_slice(px);
-            self.guide_row(r, &scratch, px);
+        for (i, px) in frame.as_bytes_mut().chunks_mut(n3 * crate::frame::IN_PLACE_ROWS).enumerate()
+        {
+            scratch.clear();
+            scratch.extend_from_slice(px);
+            self.guide_rows(i * crate::frame::IN_PLACE_ROWS, &scratch, px);
         }
         self.scratch = scratch;
         Ok(GuideOutcome::Applied)
@@ -335,12 +336,7 @@ impl AttentionMasker {
             return Ok(GuideOutcome::NotApplicable(reason));
         }
         out.resize(frame.as_bytes().len(), 0);
-        let n3 = frame.width() as usize * 3;
-        for (r, (dst, src)) in
-            out.chunks_exact_mut(n3).zip(frame.as_bytes().chunks_exact(n3)).enumerate()
-        {
-            self.guide_row(r, src, dst);
-        }
+        self.guide_rows(0, frame.as_bytes(), out);
         Ok(GuideOutcome::Applied)
     }
 
@@ -387,13 +383,12 @@ impl AttentionMasker {
         Ok(())
     }
 
-    /// `dst` = pixel row `r` of `src` blended with its interpolated mask row.
-    fn guide_row(&self, r: usize, src: &[u8], dst: &mut [u8]) {
-        let n3 = src.len();
-        let (y0, _, t) = self.row_taps[r];
-        let t15 = (t * 32768.0).min(32767.0) as i16;
-        let (a, d) = (&self.rows3[y0 * n3..][..n3], &self.diffs3[y0 * n3..][..n3]);
-        kernels::lerp_blend(self.path, dst, src, a, d, t15, &self.bg_row, self.order);
+    /// `dst` = the pixel rows of `src` from row `first` on blended with their interpolated
+    /// mask rows.
+    fn guide_rows(&self, first: usize, src: &[u8], dst: &mut [u8]) {
+        let taps = &self.row_taps[first.min(self.row_taps.len())..];
+        let (rows3, diffs3, bg) = (&self.rows3, &self.diffs3, &self.bg_row);
+        kernels::lerp_blend_rows(self.path, dst, src, rows3, diffs3, taps, bg, self.order);
     }
 
     /// Interpolates the normalised grid along rows into `self.rows` (`grid.rows x width`).

@@ -175,6 +175,10 @@ pub enum GuideOutcome {
     NotApplicable(NotApplicable),
 }
 
+/// Rows the in-place guidance paths copy to a scratch buffer at a time (then guide from it
+/// into the frame): enough to amortise the per-call work, small enough to stay in L1/L2.
+pub(crate) const IN_PLACE_ROWS: usize = 16;
+
 pub(crate) fn check_size(width: u32, height: u32) -> Result<(), GuidanceError> {
     if width == 0 || height == 0 {
         return Err(GuidanceError::new(

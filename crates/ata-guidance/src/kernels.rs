@@ -269,6 +269,7 @@ pub(crate) fn background_96(bg: [u8; 3]) -> [[i16; 32]; 3] {
     out
 }
 
+#[cfg(test)]
 explicit_simd! {
     /// Fused cone + blend over the pixels of `dxs` (column minus base column; `dy` row minus
     /// base row): `dst = bg + w · (src − bg)` with the cone weight `w` of each pixel. `src` and
@@ -284,6 +285,77 @@ explicit_simd! {
         avx512: crate::simd512::cone_blend(dst, src, dxs, dy, p, bg),
         avx2: crate::simd256::cone_blend(dst, src, dxs, dy, p, bg),
         baseline: cone_blend_portable(dst, src, dxs, dy, p, bg),
+    }
+}
+
+/// What the fused action rows need from the cone (see `action::ConeRows`): per row the
+/// columns that can lie inside it, blended with the cone weight, and the rest filled with `bg`.
+pub(crate) struct ConeFrame<'a> {
+    /// Column minus base column, per column.
+    pub(crate) dxs: &'a [f32],
+    pub(crate) base_row: f64,
+    /// From row `first_row` on, per row `(a, b)`: columns `[a, b)` are the inner span.
+    pub(crate) spans: &'a [(u32, u32)],
+    pub(crate) first_row: usize,
+    /// The inner span is the cone (α ≤ 180°), else it is where `M = 0` for sure.
+    pub(crate) inner_is_cone: bool,
+    pub(crate) weights: &'a ConeWeights,
+    pub(crate) bg96: &'a [[i16; 32]; 3],
+    /// The background over one row of channels.
+    pub(crate) bg_row: &'a [u8],
+}
+
+impl ConeFrame<'_> {
+    /// Each row of `dst` (from `src`): `blend(d, s, dxs, dy)` on the columns that can lie in the
+    /// cone, `bg` elsewhere.
+    #[inline(always)]
+    fn rows(
+        &self,
+        src: &[u8],
+        dst: &mut [u8],
+        mut blend: impl FnMut(&mut [u8], &[u8], &[f32], f32),
+    ) {
+        let (w, n3) = (self.dxs.len(), self.bg_row.len());
+        if n3 == 0 {
+            return;
+        }
+        let rows = dst.chunks_exact_mut(n3).zip(src.chunks_exact(n3));
+        for (i, ((d, s), &(a, b))) in rows.zip(self.spans).enumerate() {
+            let dy = ((self.first_row + i) as f64 - self.base_row) as f32;
+            let (a, b) = ((a as usize).min(w), (b as usize).min(w));
+            let mut cone = |lo: usize, hi: usize| {
+                if lo < hi {
+                    let (dd, ss) = (&mut d[3 * lo..3 * hi], &s[3 * lo..3 * hi]);
+                    blend(dd, ss, &self.dxs[lo..hi], dy);
+                }
+            };
+            if self.inner_is_cone {
+                cone(a, b);
+                d[..3 * a].copy_from_slice(&self.bg_row[..3 * a]);
+                d[3 * b..].copy_from_slice(&self.bg_row[3 * b..]);
+            } else {
+                cone(0, a);
+                cone(b, w);
+                d[3 * a..3 * b].copy_from_slice(&self.bg_row[3 * a..3 * b]);
+            }
+        }
+    }
+}
+
+explicit_simd! {
+    /// The fused action rows of `frame` (see [`ConeFrame`]), one call for the whole frame so
+    /// that the dispatch costs nothing per row: `dst` = `src` blended with each pixel's cone
+    /// weight. The base pixel itself is left to the caller.
+    fn cone_blend_rows(frame: &ConeFrame<'_>, src: &[u8], dst: &mut [u8]) -> () {
+        avx512: frame.rows(src, dst, |d, s, dxs, dy| {
+            crate::simd512::cone_blend(d, s, dxs, dy, frame.weights, frame.bg96)
+        }),
+        avx2: frame.rows(src, dst, |d, s, dxs, dy| {
+            crate::simd256::cone_blend(d, s, dxs, dy, frame.weights, frame.bg96)
+        }),
+        baseline: frame.rows(src, dst, |d, s, dxs, dy| {
+            cone_blend_portable(d, s, dxs, dy, frame.weights, frame.bg96)
+        }),
     }
 }
 
@@ -357,45 +429,66 @@ impl SlotOrder {
     }
 }
 
+/// Runs `$body` once per output row of [`lerp_blend_rows`], with `$d` / `$s` the row's
+/// destination and source channels, `$a` / `$dd` its grid row's weights and differences and `$t`
+/// its vertical weight in Q15.
+macro_rules! for_each_row {
+    ($dst:ident, $src:ident, $rows3:ident, $diffs3:ident, $taps:ident, $bg:ident,
+     |$d:ident, $s:ident, $a:ident, $dd:ident, $t:ident| $body:block) => {{
+        let n3 = $bg.len();
+        if n3 > 0 {
+            let rows = $dst.chunks_exact_mut(n3).zip($src.chunks_exact(n3));
+            for (($d, $s), &(y0, _, t)) in rows.zip($taps) {
+                let $t = (t * 32768.0).min(32767.0) as i16;
+                let ($a, $dd) = (&$rows3[y0 * n3..][..n3], &$diffs3[y0 * n3..][..n3]);
+                $body
+            }
+        }
+    }};
+}
+
 explicit_simd! {
-    /// Attention guidance's fused row, Q15: per channel `w = a + round(d · t / 2¹⁵)` (`a` the
-    /// weights of the grid row above, `d` the difference to the row below, `t` in Q15), then
-    /// `dst = bg + round((src − bg) · w / 2¹⁵)`. `a`, `d` and `bg` have one entry per channel
-    /// slot in `order`. Every path gives the same bytes in every order.
-    fn lerp_blend(
+    /// Attention guidance's fused rows, Q15: output row `r` (of `bg.len()` channels) takes grid
+    /// row `y0` of `taps[r] = (y0, _, t)`: per channel `w = a + round(d · t / 2¹⁵)` (`a` that
+    /// grid row's weights in `rows3`, `d` its difference to the next one in `diffs3`), then
+    /// `dst = bg + round((src − bg) · w / 2¹⁵)`. `rows3`, `diffs3` and `bg` have one entry per
+    /// channel slot in `order`. Every path gives the same bytes in every order. One call covers
+    /// the whole frame, so the dispatch costs nothing per row.
+    fn lerp_blend_rows(
         dst: &mut [u8],
         src: &[u8],
-        a: &[i16],
-        d: &[i16],
-        t: i16,
+        rows3: &[i16],
+        diffs3: &[i16],
+        taps: &[(usize, usize, f32)],
         bg: &[i16],
         order: SlotOrder,
     ) -> () {
-        avx512: {
-            let n = dst.len().min(src.len()).min(a.len()).min(d.len()).min(bg.len());
+        avx512: for_each_row!(dst, src, rows3, diffs3, taps, bg, |d, s, a, dd, t| {
             let mut done = 0;
             if order == SlotOrder::Unpack64 {
-                done = crate::simd512::lerp_blend_unpacked(&mut dst[..n], src, a, d, t, bg);
+                done = crate::simd512::lerp_blend_unpacked(d, s, a, dd, t, bg);
             }
             if order != SlotOrder::Unpack32 {
-                let (s, aa, dd, b) = (&src[done..n], &a[done..n], &d[done..n], &bg[done..n]);
-                done += crate::simd512::lerp_blend(&mut dst[done..n], s, aa, dd, t, b);
+                let (ss, aa, ddd, b) = (&s[done..], &a[done..], &dd[done..], &bg[done..]);
+                done += crate::simd512::lerp_blend(&mut d[done..], ss, aa, ddd, t, b);
             }
-            lerp_blend_rest(dst, src, a, d, t, bg, order, done)
-        },
-        avx2: {
+            lerp_blend_rest(d, s, a, dd, t, bg, order, done);
+        }),
+        avx2: for_each_row!(dst, src, rows3, diffs3, taps, bg, |d, s, a, dd, t| {
             let done = match order {
-                SlotOrder::Unpack32 => crate::simd256::lerp_blend_unpacked(dst, src, a, d, t, bg),
-                SlotOrder::Natural => crate::simd256::lerp_blend(dst, src, a, d, t, bg),
+                SlotOrder::Unpack32 => crate::simd256::lerp_blend_unpacked(d, s, a, dd, t, bg),
+                SlotOrder::Natural => crate::simd256::lerp_blend(d, s, a, dd, t, bg),
                 SlotOrder::Unpack64 => 0,
             };
-            lerp_blend_rest(dst, src, a, d, t, bg, order, done)
-        },
-        baseline: lerp_blend_rest(dst, src, a, d, t, bg, order, 0),
+            lerp_blend_rest(d, s, a, dd, t, bg, order, done);
+        }),
+        baseline: for_each_row!(dst, src, rows3, diffs3, taps, bg, |d, s, a, dd, t| {
+            lerp_blend_rest(d, s, a, dd, t, bg, order, 0);
+        }),
     }
 }
 
-/// The channels of [`lerp_blend`] from `done` on: natural order there once the whole blocks of
+/// The channels of one row of [`lerp_blend_rows`] from `done` on: natural order there once the whole blocks of
 /// `order` are done, else all of them in slot order.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -497,6 +590,34 @@ fn lerp_q15_rest(out: &mut [i16], row: &[f32], i0: &[i32], i1: &[i32], t: &[f32]
         let v1 = row[(i1[j] as usize).min(last)];
         let m = v0 + t[j] * (v1 - v0);
         out[j] = (((m * 32768.0).min(32767.0) + MAGIC).to_bits() & 0xFFFF) as i16;
+    }
+}
+
+per_path! {
+    /// The action path's column spans (`ConeSpans::rows`): for row `r` and `dy = r − v0`, each plane `k · dx + c · dy ≥ t` bounds
+    /// `dx` from below (`k > 0`) or above (`k < 0`), or keeps / empties the whole row (`k = 0`).
+    fn span_rows(out: &mut [(u32, u32)], planes: &[(f64, f64, f64); 2], base: (f64, f64), w: f64) {
+        // Per plane, the bound on dx as `p + q · dy` and its side `s` (+1 lower, −1 upper), or for
+        // k = 0 (`s = 0`) the row test `q · dy ≥ p`: no division in the loop.
+        let bounds =
+            planes.map(|(k, c, t)| if k != 0.0 { (t / k, -c / k, k.signum()) } else { (t, c, 0.0) });
+        for (r, span) in out.iter_mut().enumerate() {
+            let dy = r as f64 - base.1;
+            let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+            for &(p, q, s) in &bounds {
+                if s > 0.0 {
+                    lo = lo.max(p + q * dy);
+                } else if s < 0.0 {
+                    hi = hi.min(p + q * dy);
+                } else if q * dy < p {
+                    (lo, hi) = (f64::INFINITY, f64::NEG_INFINITY);
+                }
+            }
+            // Columns c with lo ≤ c − u0 ≤ hi; NaN-free since the planes are finite.
+            let a = (lo + base.0).ceil().clamp(0.0, w);
+            let b = ((hi + base.0).floor() + 1.0).clamp(0.0, w);
+            *span = (a as u32, b.max(a) as u32);
+        }
     }
 }
 
