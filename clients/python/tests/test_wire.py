@@ -84,6 +84,10 @@ CASES: dict[str, dict[str, Any]] = {
         "overrides": GuidanceOverrides(),
         "step": 1,
     },
+    "large frames (3- and 4-byte lengths)": {
+        "images": {"a": np.zeros((224, 224, 3), np.uint8), "b": np.full((840, 840, 3), 7, np.uint8)},
+        "step": 2**40,
+    },
     "axis angle only": {
         "images": {"agentview": FRAMES["agentview"]},
         "state": RobotState(eef=EefPose([0.0, 0.0, 0.0], AxisAngle(np.array([0.0, 0.0, 0.1])))),

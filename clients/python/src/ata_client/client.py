@@ -126,9 +126,9 @@ class AtaClient:
         self.stub = ata_pb2_grpc.AtaServiceStub(channel)
         # Act's hot path: the request is encoded by ata_client.wire and the reply read lazily, so
         # grpc gets and returns bytes (interceptors on a supplied channel see them as bytes too).
-        self._act = channel.unary_unary("/ata.v1.AtaService/Act", request_serializer=None, response_deserializer=None)
+        self._act = channel.unary_unary("/ata.v1.AtaService/Act", _registered_method=True)
         self._episode = channel.stream_stream(
-            "/ata.v1.AtaService/Episode", request_serializer=None, response_deserializer=None
+            "/ata.v1.AtaService/Episode", _registered_method=True
         )
 
     # -- plumbing -------------------------------------------------------------------------------

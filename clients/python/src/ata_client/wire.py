@@ -43,9 +43,16 @@ _pack_d3 = struct.Struct("<BdBdBd").pack
 _pack_d4 = struct.Struct("<BdBdBdBd").pack
 
 
+_SMALL = tuple(bytes((n,)) for n in range(128))
+
+
 def _varint(n: int) -> bytes:
     if n < 0x80:
-        return bytes((n,))
+        return _SMALL[n]
+    if n < 0x4000:
+        return bytes((n & 0x7F | 0x80, n >> 7))
+    if n < 0x20_0000:
+        return bytes((n & 0x7F | 0x80, (n >> 7) & 0x7F | 0x80, n >> 14))
     out = bytearray()
     while n >= 0x80:
         out.append((n & 0x7F) | 0x80)
