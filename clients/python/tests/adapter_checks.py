@@ -121,9 +121,11 @@ def check_layout(
     patch_module: Callable[[], torch.nn.Module],
     decoder_input: Callable[[], torch.nn.Module],
     cell: tuple[int, int] = (1, 2),
+    patches_per_token: int = 1,
 ) -> None:
-    """Perturb one patch of each camera: its patch embedding alone changes, and at the decoder's
-    input only tokens inside that camera's span (``Info``'s ``TokenLayout``) change."""
+    """Perturb one token's pixels of each camera: its patch embedding(s) alone change, and at the
+    decoder's input only tokens inside that camera's span (``Info``'s ``TokenLayout``) change.
+    ``patches_per_token``: the side of the patch block one token merges (SmolVLA's pixel shuffle: 2)."""
     info = adapter.info()
     for k, cam in enumerate(info.cameras):
         lay = cam.tokens
@@ -151,9 +153,11 @@ def check_layout(
         (p0, x0), (p1, x1) = seen
         # patch embeddings: [cams, C, gh, gw] (conv) or [cams, gh*gw, C]
         d = (p0 - p1).abs()
-        d = d.sum(1) if d.dim() == 4 else d.sum(-1).reshape(d.shape[0], lay.grid_rows, lay.grid_cols)
+        s = patches_per_token
+        gh, gw = lay.grid_rows * s, lay.grid_cols * s
+        d = d.sum(1) if d.dim() == 4 else d.sum(-1).reshape(d.shape[0], gh, gw)
         changed = {tuple(int(v) for v in ix) for ix in torch.nonzero(d > 1e-6)}
-        assert changed == {(k, r, c)}, changed
+        assert changed == {(k, r * s + i, c * s + j) for i in range(s) for j in range(s)}, changed
         tokens = set(torch.nonzero((x0 - x1).abs().sum(-1)[0] > 1e-6).flatten().tolist())
         span = set(range(lay.token_offset, lay.token_offset + lay.count))
         assert tokens and tokens <= span, (cam.name, sorted(tokens)[:8], lay)

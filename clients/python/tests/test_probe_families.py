@@ -55,6 +55,12 @@ def test_failure_classes_are_exact(model_type: str, extra: dict[str, Any], what:
     v = registry_walk.walk_one(model_type, registry, extra)
     if v.verdict == "skipped":
         pytest.skip(f"{model_type} ({what}): {v.detail}")
+    assert v.verdict != "wrong", (what, v)
+    if v.verdict == "refused" and int(transformers.__version__.split(".")[0]) < 5:
+        # transformers 4.x: some families (OLMoE) still have their own attention classes that call
+        # no attention function; the recomputation refuses what it cannot reproduce (clip_qkv)
+        assert "ProbeError" in v.detail, v
+        return
     assert v.verdict == "exact", (what, v)
     assert v.max_error is not None and v.max_error <= 1e-5
 

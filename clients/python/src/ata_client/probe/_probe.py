@@ -374,6 +374,11 @@ class AttentionProbe:
                         f"{self.family}: layer {i}: the attention function got a query of shape "
                         f"{tuple(getattr(query, 'shape', ()))} for a sequence of {p.seq}"
                     )
+                if call.arguments.get("softcap") and getattr(call.function, "__name__", "") == "sdpa_attention_forward":
+                    raise ProbeError(
+                        f"{self.family}: layer {i}: the model runs SDPA, which drops its attention soft-cap "
+                        f"({call.arguments.get('softcap')}): its attention is not the model's; load it with eager"
+                    )
                 row = row_from_call(module, i, call, p.q_pos, p.keep)[..., : p.seq]
                 self._record(state, i, row, p, "intercepted")
             except ProbeError as e:
