@@ -185,6 +185,8 @@ def main() -> None:
     ap.add_argument("--calls", type=int, default=2000, help="calls per path")
     ap.add_argument("--block", type=int, default=100, help="calls in a row before the next path")
     ap.add_argument("--warmup", type=int, default=100, help="calls per path before timing")
+    ap.add_argument("--serve-arg", action="append", default=[], metavar="ARG",
+                    help="an extra `ata serve` argument (repeat), e.g. --serve-arg=--worker-threads=1")
     ap.add_argument("--role", choices=["anchor", "openpi-worker"], help=argparse.SUPPRESS)
     ap.add_argument("--shape", type=int, nargs=2, default=[8, 7], help=argparse.SUPPRESS)
     ap.add_argument("--targets", nargs="*", default=[], help=argparse.SUPPRESS)
@@ -214,7 +216,7 @@ def drive(args: argparse.Namespace) -> None:
             ata = spawn([str(args.ata), "serve", "--backend", "mock", "--preset", "none",
                          "--listen", "127.0.0.1:0", "--metrics-listen", "off", "--view-listen", "off",
                          "--openpi-listen", "127.0.0.1:0", "--openpi-preset", "libero",
-                         "--log", "warn"], log)
+                         "--log", "warn", *args.serve_arg], log)
             procs.append(ata)
             at = read_until(ata, {"grpc": "listening on ", "openpi": "openpi websocket on ws://"})
             client = AtaClient(at["grpc"], timeout=20)

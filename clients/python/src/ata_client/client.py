@@ -387,8 +387,8 @@ class EpisodeStream:
         self.id: str = ""
         self.guidance: GuidanceConfig | None = None
         self.summary: EpisodeSummary | None = None
-        self._requests: queue.Queue[bytes | None] = queue.Queue()
-        self._responses: queue.Queue[Any] = queue.Queue()
+        self._requests: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
+        self._responses: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._call: Any = None
         self._reader: threading.Thread | None = None
         self._done = False  # the server's side is over (ended, error, or cancelled)
