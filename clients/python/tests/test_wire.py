@@ -208,3 +208,23 @@ def test_async_client(client: AtaClient, py_mock: Any) -> None:
                 await c.act_in("", images)
 
     asyncio.run(go())
+
+
+def test_supplied_channel_with_an_interceptor(client: AtaClient, py_mock: Any) -> None:
+    import grpc
+
+    seen: list[tuple[str, type]] = []
+
+    class Record(grpc.UnaryUnaryClientInterceptor):  # type: ignore[misc]
+        def intercept_unary_unary(self, continuation: Any, details: Any, request: Any) -> Any:
+            seen.append((details.method, type(request)))
+            return continuation(details, request)
+
+    channel = grpc.intercept_channel(grpc.insecure_channel(client.target), Record())
+    with AtaClient(channel=channel, timeout=20.0) as c:
+        images = support.frames(6, {"agentview": (224, 224), "wrist": (224, 224)})
+        res = c.act(images, "lift", step=0, overrides=GuidanceOverrides(preset="none"))
+        assert res.actions.shape == (8, 7)
+        assert c.describe().backend.cameras
+    assert ("/ata.v1.AtaService/Act", bytes) in seen  # the encoded request, as documented
+    channel.close()

@@ -18,6 +18,12 @@ Variants: :meth:`AtaClient.stream` runs an episode over one bidirectional ``Epis
 (same ``act``/``summary`` API); :meth:`AtaClient.act` without an episode is the stateless mode
 (the caller passes the step index, e.g. replicas behind a load balancer).
 
+``act`` is written straight to the wire (:mod:`ata_client.wire`: the request encoded as bytes with
+one copy of a raw frame, the reply's actions read from its packed floats and the guidance report
+decoded on first access); ``docs/python-client.md`` gives its cost next to openpi's transport and
+``clients/python/benchmarks/bench_controller.py`` measures it.  :class:`EpisodeStream` is the
+cheapest path per step for an episode; ``ata_client.aio.AsyncAtaClient`` is the asyncio client.
+
 Every failed call raises an :class:`~ata_client.errors.AtaError` subclass carrying the gRPC code
 and message (``InvalidArgumentError``, ``NotFoundError``, ``UnavailableError``,
 ``DeadlineExceededError``, ...).  Deadlines: ``timeout`` (seconds) on the client is the default
