@@ -30,6 +30,7 @@ see docs/adapters.md.
 
 from __future__ import annotations
 
+import inspect
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -49,7 +50,7 @@ from ._common import AdapterConfig, byte_tokens, cameras_from, frame, grid_of, s
 
 KIND = "lerobot"
 
-__all__ = ["LeRobotAdapter", "SmolVLAPrefix", "SmolVLAProbe", "save_tiny_smolvla"]
+__all__ = ["LeRobotAdapter", "PiPrefix", "SmolVLAPrefix", "SmolVLAProbe", "save_tiny_smolvla", "tiny_pi_policy"]
 
 
 class SmolVLAPrefix(nn.Module):
@@ -74,13 +75,48 @@ class SmolVLAPrefix(nn.Module):
         embs, pad_masks, att_masks = f.embed_prefix(images, img_masks, lang_tokens, lang_masks, state=state)
         att_2d = make_att_2d_masks(pad_masks, att_masks)
         position_ids = torch.cumsum(pad_masks, dim=1) - 1
-        return f.vlm_with_expert.forward(
+        vwe = f.vlm_with_expert
+        extra = {"fill_kv_cache": True} if "fill_kv_cache" in inspect.signature(vwe.forward).parameters else {}
+        return vwe.forward(
             attention_mask=att_2d,
             position_ids=position_ids,
             past_key_values=None,
             inputs_embeds=[embs, None],
             use_cache=f.config.use_cache,
-            fill_kv_cache=True,
+            **extra,  # lerobot 0.4.x
+        )
+
+
+class PiPrefix(nn.Module):
+    """The prefix pass of pi0 / pi0.5's ``sample_actions`` (lerobot >= 0.5), as a module the probe calls:
+    ``embed_prefix`` -> the 2D prefix mask (bidirectional) -> its 4D float form -> the PaliGemma
+    language model alone, eager, as ``sample_actions`` sets it."""
+
+    def __init__(self, flow: Any) -> None:
+        super().__init__()
+        self.flow = flow
+
+    def forward(
+        self,
+        images: list[torch.Tensor],
+        img_masks: list[torch.Tensor],
+        lang_tokens: torch.Tensor,
+        lang_masks: torch.Tensor,
+        use_cache: bool = False,
+    ) -> Any:
+        from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+
+        f = self.flow
+        embs, pad_masks, att_masks = f.embed_prefix(images, img_masks, lang_tokens, lang_masks)
+        att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks))
+        pwe = f.paligemma_with_expert
+        pwe.paligemma.model.language_model.config._attn_implementation = "eager"
+        return pwe.forward(
+            attention_mask=att_4d,
+            position_ids=torch.cumsum(pad_masks, dim=1) - 1,
+            past_key_values=None,
+            inputs_embeds=[embs, None],
+            use_cache=False,
         )
 
 
@@ -235,21 +271,31 @@ class LeRobotAdapter(VlaAdapter):
         self.config = config
         self.tokenizer = tokenizer
         self.kind = str(config.extra.get("policy", ""))
-        if self.kind != "smolvla":
-            raise ValueError(f"lerobot policy {self.kind!r}: this adapter serves smolvla (see docs/adapters.md)")
         p = next(policy.parameters())
         self.device, self.dtype = p.device, p.dtype
         self.flow = policy.model
-        self.prefix = SmolVLAPrefix(self.flow)
         self.image_keys = list(policy.config.image_features)
         if len(self.image_keys) != len(config.cameras):
             raise ValueError(f"{len(config.cameras)} cameras for the policy's image features {self.image_keys}")
+        self.special = 0
+        self.prefix: nn.Module
+        if self.kind == "smolvla":
+            self.prefix = SmolVLAPrefix(self.flow)
+            size = tuple(policy.config.resize_imgs_with_padding)
+            embed = self.flow.vlm_with_expert.embed_image
+            self.special = 1 if self.flow.add_image_special_tokens else 0
+            self.layers = self.flow.vlm_with_expert.get_vlm_model().text_model.layers
+        elif self.kind in ("pi0", "pi05"):
+            self.prefix = PiPrefix(self.flow)
+            size = tuple(policy.config.image_resolution)
+            embed = self.flow.paligemma_with_expert.embed_image
+            self.layers = self.flow.paligemma_with_expert.paligemma.model.language_model.layers
+        else:
+            raise ValueError(f"lerobot policy {self.kind!r}: this adapter serves smolvla, pi0 and pi05")
         with torch.no_grad():
-            dummy = torch.zeros(1, 3, *policy.config.resize_imgs_with_padding, device=self.device)
-            self.tokens_per_image = int(self.flow.vlm_with_expert.embed_image(dummy).shape[1])
+            self.tokens_per_image = int(embed(torch.zeros(1, 3, *size, device=self.device)).shape[1])
         self.grid = grid_of(self.tokens_per_image)
-        self.special = 1 if self.flow.add_image_special_tokens else 0
-        self.num_layers = len(self.flow.vlm_with_expert.get_vlm_model().text_model.layers)
+        self.num_layers = len(self.layers)
 
     @classmethod
     def from_pretrained(
@@ -277,7 +323,9 @@ class LeRobotAdapter(VlaAdapter):
         return self.prefix
 
     def make_probe(self, layer: int) -> AttentionProbe:
-        return SmolVLAProbe(self.prefix, layer)
+        if isinstance(self.prefix, SmolVLAPrefix):
+            return SmolVLAProbe(self.prefix, layer)
+        return AttentionProbe(self.prefix, layer, layers=self.layers)
 
     def info(self) -> BackendInfo:
         n = self.tokens_per_image
@@ -306,6 +354,10 @@ class LeRobotAdapter(VlaAdapter):
         dim = int(self.policy.config.input_features["observation.state"].shape[0])
         b["observation.state"] = torch.from_numpy(state_vector(obs, dim))[None].to(self.device)
         text = obs.instruction + "\n"
+        if self.kind == "pi05":  # pi0.5 puts the discretised state into the prompt; the tiny model: bytes
+            text = (
+                f"Task: {obs.instruction}, State: " + " ".join(str(int(x)) for x in b["observation.state"][0]) + ";\n"
+            )
         if self.tokenizer is not None:
             ids = list(self.tokenizer(text, add_special_tokens=False).input_ids)
         else:
@@ -319,15 +371,15 @@ class LeRobotAdapter(VlaAdapter):
     def encode(self, obs: Observation) -> EncodedObservation:
         b = self.batch(obs)
         pol = self.policy
-        images, img_masks = pol.prepare_images(b)
-        state = pol.prepare_state(b)
-        inputs = {
-            "images": images,
-            "img_masks": img_masks,
+        inputs: dict[str, Any] = {
             "lang_tokens": b["observation.language.tokens"],
             "lang_masks": b["observation.language.attention_mask"],
-            "state": state,
         }
+        if self.kind == "smolvla":
+            inputs["images"], inputs["img_masks"] = pol.prepare_images(b)
+            inputs["state"] = pol.prepare_state(b)
+        else:
+            inputs["images"], inputs["img_masks"] = pol._preprocess_images(b)
         n = self.tokens_per_image
         spans = [
             ImageSpan(offset=k * (n + 2 * self.special) + self.special, count=n, grid=self.grid, name=c.name)
@@ -428,3 +480,63 @@ def save_tiny_smolvla(
     ).save(path)  # fmt: skip
     json.loads((path / "ata_adapter.json").read_text(encoding="utf-8"))
     return path
+
+
+def tiny_pi_policy(
+    kind: str = "pi0",
+    *,
+    cameras: tuple[tuple[str, int, int], ...] = (("base", 56, 56), ("wrist", 56, 56)),
+    action_dim: int = 6,
+    action_horizon: int = 4,
+    seed: int = 0,
+) -> tuple[Any, AdapterConfig]:
+    """A tiny random pi0 / pi0.5 (lerobot >= 0.5) built in code: its Gemma configs chosen here
+    (PaliGemma 2 layers, hidden 64, MQA, head_dim 16; expert hidden 32) -- lerobot names only
+    ``gemma_2b`` / ``gemma_300m`` -- and a 1-layer SigLIP at 56x56 (14-px patches: 16 = 4x4 tokens
+    per camera).  Token ids are bytes; nothing is downloaded.  Returns (policy, adapter config)."""
+    import importlib
+
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    mp: Any = importlib.import_module(f"lerobot.policies.{kind}.modeling_{kind}")
+    cfg_mod: Any = importlib.import_module(f"lerobot.policies.{kind}.configuration_{kind}")
+    tiny = {
+        "gemma_2b": mp.GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=16),
+        "gemma_300m": mp.GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=4, num_kv_heads=1, head_dim=16),
+    }
+    original_config, original_vlm = mp.get_gemma_config, mp.PaliGemmaForConditionalGenerationWithPiGemma
+
+    def small_vlm(config: Any) -> Any:
+        vc = config.vision_config
+        vc.hidden_size, vc.intermediate_size, vc.num_hidden_layers, vc.num_attention_heads = 32, 64, 1, 2
+        vc.projection_dim = config.projection_dim = config.text_config.hidden_size
+        return original_vlm(config)
+
+    size = cameras[0][1]
+    feats = {f"observation.images.{n}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, h, w)) for n, w, h in cameras}
+    feats["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(6,))
+    config_cls = cfg_mod.PI0Config if kind == "pi0" else cfg_mod.PI05Config
+    cfg = config_cls(
+        image_resolution=(size, size), input_features=feats,
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))},
+        chunk_size=max(4, action_horizon), n_action_steps=max(4, action_horizon), max_state_dim=8,
+        max_action_dim=max(8, action_dim), num_inference_steps=2, device="cpu", dtype="float32",
+    )  # fmt: skip
+    mp.get_gemma_config = lambda variant: tiny[variant]
+    mp.PaliGemmaForConditionalGenerationWithPiGemma = small_vlm
+    try:
+        torch.manual_seed(seed)
+        policy = (mp.PI0Policy if kind == "pi0" else mp.PI05Policy)(cfg).eval()
+    finally:
+        mp.get_gemma_config, mp.PaliGemmaForConditionalGenerationWithPiGemma = original_config, original_vlm
+    with torch.no_grad():  # attention of a visible size
+        g = torch.Generator().manual_seed(seed + 1)
+        for layer in policy.model.paligemma_with_expert.paligemma.model.language_model.layers:
+            for proj in (layer.self_attn.q_proj, layer.self_attn.k_proj):
+                proj.weight.copy_(torch.randn(proj.weight.shape, generator=g) * 0.3)
+    config = AdapterConfig(
+        kind=KIND, cameras=cameras_from(cameras), action_dim=action_dim, action_horizon=action_horizon,
+        state_dim=6, seed=seed, name=f"tiny-{kind}",
+        extra={"policy": kind, "byte_tokens": True, "text_token_offset": 3, "max_instruction_bytes": 80},
+    )  # fmt: skip
+    return policy, config

@@ -206,9 +206,7 @@ class OpenVLAAdapter(VlaAdapter):
             if step + 1 == self.config.action_dim:
                 break
             full_mask = torch.cat([full_mask, full_mask.new_ones(1, 1)], dim=1)
-            cache = getattr(out, "past_key_values", None)
-            if cache is None:
-                cache = out.cache
+            cache = out["cache"] if "cache" in out.keys() else out.past_key_values
             out = self.vla(input_ids=nxt, attention_mask=full_mask, past_key_values=cache, use_cache=True)
         return tokens
 
