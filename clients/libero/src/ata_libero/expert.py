@@ -205,8 +205,8 @@ class ScriptedExpert:
                 o = obs_fn()
                 goal = goal_fn(o)
                 err = goal - o["robot0_eef_pos"]
-                if goal[2] >= self.safe_z - 1e-9:  # moves at the safe height: the arm may not reach its z
-                    err[2] = max(0.0, err[2] - 0.03)
+                if abs(goal[2] - self.safe_z) < 1e-9:  # the approach at the safe height: the arm may not reach its z
+                    err[2] = max(0.0, err[2] - 0.03) if err[2] > 0 else err[2]
                 if tol > 0 and float(np.linalg.norm(err)) < tol:
                     break
                 yield self._action(o, goal, grip)
