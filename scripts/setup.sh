@@ -59,6 +59,36 @@ if ! .venv-libero/bin/python -c 'import libero.libero, h5py, openpi_client, ata_
 fi
 .venv-libero/bin/python -m pip install --quiet --disable-pip-version-check -e clients/python
 # <<< ata-libero
+# >>> LeRobot environments (clients/python/tests/test_adapter_lerobot.py; opt-in: ATA_LEROBOT=1
+# scripts/setup.sh --torch).  lerobot pins its own torch and transformers, so each gets a venv
+# beside .venv, ~8 GB and 5-7 min from PyPI each (too slow for every CI run; scripts/test.sh runs
+# their tests where they exist; docs/adapters.md):
+#   .venv-lerobot     CPython 3.11 (this machine's) + lerobot 0.4.4, the newest for 3.11
+#                     (torch < 2.11, transformers 4.57): SmolVLA, and the probe on transformers 4.x;
+#   .venv-lerobot312  CPython 3.12 (pyenv's 3.12.1) + lerobot 0.6.1 (torch < 2.12, transformers
+#                     5.5): SmolVLA, pi0, pi0.5 -- 0.4.4's pi policies need LeRobot's transformers
+#                     fork, which is not on PyPI.
+# ata-client goes in --no-deps, then its own pins: lerobot's wandb pins protobuf < 7 (pip warns;
+# wandb is never imported), ata-client's stubs need protobuf 7.
+if [ "${ATA_LEROBOT:-0}" = 1 ]; then
+  lerobot_env() {  # venv, python, lerobot requirement
+    [ -x "$1/bin/python" ] || "$2" -m venv "$1"
+    if ! "$1/bin/python" -c 'import lerobot, ata_client.probe' >/dev/null 2>&1; then
+      "$1/bin/python" -m pip install --quiet --disable-pip-version-check "$3" 'pytest>=8'
+      "$1/bin/python" -m pip install --quiet --disable-pip-version-check \
+        'grpcio>=1.86.0' 'grpcio-health-checking>=1.86.0' 'protobuf>=7.35.1,<8'
+      "$1/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps -e clients/python
+    fi
+  }
+  lerobot_env .venv-lerobot python3 'lerobot[smolvla]==0.4.4'
+  py312="$(command -v python3.12 || ls "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.12*/bin/python3.12 2>/dev/null | head -1 || true)"
+  if [ -n "$py312" ]; then
+    lerobot_env .venv-lerobot312 "$py312" 'lerobot[smolvla]==0.6.1'
+  else
+    echo "warning: no Python 3.12; .venv-lerobot312 (LeRobot pi0 / pi0.5) not made" >&2
+  fi
+fi
+# <<< LeRobot environments
 # Live view browser test (tests/live_view/test_browser.py): headless Chromium from Debian.
 if ! command -v chromium >/dev/null; then
   if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then

@@ -20,3 +20,13 @@ echo "== pytest (LIBERO: camera check on real renders, a short episode through a
 MUJOCO_GL=egl .venv-libero/bin/python -m pytest -q clients/libero/tests
 echo "== pytest (openpi-client, in .venv-openpi)"
 .venv-openpi/bin/python -m pytest -q tests/openpi
+# LeRobot adapters (and the probe on transformers 4.57), where ATA_LEROBOT=1 scripts/setup.sh made the venvs
+if [ -x .venv-lerobot/bin/python ]; then
+  echo "== pytest (LeRobot 0.4.4: SmolVLA; the probe on transformers 4.57; in .venv-lerobot)"
+  .venv-lerobot/bin/python -m pytest -q -p no:cacheprovider clients/python/tests/test_adapter_lerobot.py \
+    clients/python/tests/test_probe.py clients/python/tests/test_probe_families.py clients/python/tests/test_adapter_openvla.py
+fi
+if [ -x .venv-lerobot312/bin/python ]; then
+  echo "== pytest (LeRobot 0.6.1: SmolVLA, pi0, pi0.5; in .venv-lerobot312)"
+  .venv-lerobot312/bin/python -m pytest -q -p no:cacheprovider clients/python/tests/test_adapter_lerobot.py
+fi

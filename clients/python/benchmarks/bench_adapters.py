@@ -16,6 +16,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
 import argparse
+import importlib.util
 import statistics
 import tempfile
 import time
@@ -47,6 +48,11 @@ def builders() -> dict[str, Callable[[Path], VlaAdapter]]:
         from ata_client.adapters.lerobot import LeRobotAdapter, save_tiny_smolvla
 
         out["LeRobot SmolVLA"] = lambda d: LeRobotAdapter.from_pretrained(save_tiny_smolvla(d))
+        if importlib.util.find_spec("lerobot.policies.common") is not None:  # lerobot >= 0.5
+            from ata_client.adapters.lerobot import tiny_pi_policy
+
+            out["LeRobot pi0"] = lambda d: LeRobotAdapter(*tiny_pi_policy("pi0"))
+            out["LeRobot pi0.5"] = lambda d: LeRobotAdapter(*tiny_pi_policy("pi05"))
     return out
 
 
