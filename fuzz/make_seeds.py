@@ -113,12 +113,72 @@ def observation_seeds(d: Path) -> None:
     write(d, "two_cameras", obs.SerializeToString())
 
 
+def msgpack(v) -> bytes:
+    """A minimal msgpack encoder (dict, list, str, bytes, bool, None, int >= 0, float)."""
+    if v is None:
+        return b"\xc0"
+    if v is True or v is False:
+        return b"\xc3" if v else b"\xc2"
+    if isinstance(v, int):
+        return bytes([v]) if v < 128 else b"\xcf" + struct.pack(">Q", v)
+    if isinstance(v, float):
+        return b"\xcb" + struct.pack(">d", v)
+    if isinstance(v, str):
+        b = v.encode()
+        return (bytes([0xA0 | len(b)]) if len(b) < 32 else b"\xd9" + bytes([len(b)])) + b
+    if isinstance(v, bytes):
+        return b"\xc6" + struct.pack(">I", len(v)) + v
+    if isinstance(v, list):
+        return b"\xdc" + struct.pack(">H", len(v)) + b"".join(msgpack(x) for x in v)
+    if isinstance(v, dict):
+        items = b"".join(msgpack(k) + msgpack(x) for k, x in v.items())
+        return b"\xde" + struct.pack(">H", len(v)) + items
+    raise TypeError(type(v))
+
+
+def ndarray(dtype: str, shape: list, data: bytes) -> dict:
+    return {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": shape}
+
+
+def openpi_seeds(d: Path) -> None:
+    image = ndarray("|u1", [4, 4, 3], bytes(range(48)))
+    state = ndarray("<f4", [8], struct.pack("<8f", 0.1, 0.0, 1.0, 0.0, 0.0, 0.0, 0.5, 0.5))
+    obs = {"observation/image": image, "observation/state": state, "prompt": "pick up the bowl"}
+    write(d, "libero", msgpack(obs))
+    obs["observation/wrist_image"] = ndarray("|u1", [2, 2, 3], bytes(12))
+    obs["observation/state"] = [0.1, 0.0, 1.0, 0.0, 0.0, 0.0, 0.5, 0.5]
+    write(d, "libero_wrist_list_state", msgpack(obs))
+    write(d, "not_a_dict", msgpack([None, None, None]))
+
+
+def replies_seeds(d: Path) -> None:
+    try:
+        from ata_client.proto import backend_pb2 as b
+    except ImportError:
+        print("make_seeds: ata_client missing, no backend reply seeds", file=sys.stderr)
+        return
+    info = b.BackendInfo(name="m", version="1", num_layers=4, action_dim=7, action_horizon=2)
+    cam = info.cameras.add(name="agentview", width=224, height=224, required=True)
+    cam.tokens.grid_rows, cam.tokens.grid_cols, cam.tokens.token_offset = 16, 16, 1
+    write(d, "info", b"\x00" + info.SerializeToString())
+    att = b.AttentionResponse()
+    a = att.cameras.add(camera="agentview", heads=2, grid_rows=4, grid_cols=4)
+    a.values.extend([float(i % 5) for i in range(32)])
+    write(d, "attention", b"\x01" + att.SerializeToString())
+    pred = b.PredictResponse()
+    pred.actions.horizon, pred.actions.dim = 2, 7
+    pred.actions.values.extend([0.0] * 14)
+    write(d, "predict", b"\x02" + pred.SerializeToString())
+
+
 def main() -> None:
     out = Path(sys.argv[1] if len(sys.argv) > 1 else "fuzz/seeds")
     root = Path(__file__).resolve().parent.parent
     scene_seeds(out / "scene", root)
     image_seeds(out / "image")
     observation_seeds(out / "observation")
+    openpi_seeds(out / "openpi")
+    replies_seeds(out / "replies")
 
 
 if __name__ == "__main__":

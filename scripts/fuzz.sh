@@ -3,6 +3,8 @@
 #   observation  protobuf bytes -> Observation decode + validation (the middleware's path)
 #   image        raw RGB8 / JPEG / PNG bytes -> image_from_proto (pixel limit from the header)
 #   scene        SCENE.json text -> ata mask's scene parser, then the action mask
+#   openpi       openpi websocket message -> msgpack size scan, decode, LIBERO mapping
+#   replies      a backend's Info / Attention / Predict reply -> wire scan, decode, the checks
 #
 #   scripts/fuzz.sh [--smoke|--long] [TARGET...]
 #     --smoke  (default) 10 s per target; exits non-zero on any crash (part of scripts/test.sh)
@@ -24,12 +26,12 @@ for a in "$@"; do
   case "$a" in
     --smoke) mode=smoke ;;
     --long) mode=long ;;
-    -h|--help) sed -n 2,17p "$0"; exit 0 ;;
-    observation|image|scene) targets+=("$a") ;;
+    -h|--help) sed -n 2,19p "$0"; exit 0 ;;
+    observation|image|scene|openpi|replies) targets+=("$a") ;;
     *) echo "fuzz.sh: unknown argument $a (expected --smoke, --long or a target)" >&2; exit 2 ;;
   esac
 done
-[ ${#targets[@]} -gt 0 ] || targets=(observation image scene)
+[ ${#targets[@]} -gt 0 ] || targets=(observation image scene openpi replies)
 
 export RUSTFLAGS="--cfg fuzzing -Cpasses=sancov-module \
  -Cllvm-args=-sanitizer-coverage-level=4 \

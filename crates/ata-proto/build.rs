@@ -16,6 +16,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     tonic_prost_build::configure()
         // Image bytes are carried as `bytes::Bytes`, so frames are not copied on decode.
         .bytes(".ata.v1.Image.data")
+        // Bounds repeated fields on the wire before prost decodes them (src/codec.rs).
+        .codec_path("crate::codec::BoundedCodec")
         .compile_fds(fds)?;
     Ok(())
 }

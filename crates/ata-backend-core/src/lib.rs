@@ -4,11 +4,13 @@
 //! runtime) through [`Backend`]. Observations reach a backend already decoded and validated.
 
 mod error;
+pub mod limits;
 mod types;
 
 use std::sync::Arc;
 
 pub use error::BackendError;
+pub use limits::clip;
 pub use types::{
     ActionChunk, AttentionRequest, BackendInfo, CallContext, CameraAttention, CameraInput,
     CameraSpec, Observation, PredictRequest, RgbImage, RobotState, TokenLayout,

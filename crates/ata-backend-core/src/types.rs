@@ -4,6 +4,10 @@ use ata_guidance::{AttentionGrid, EefPose, GuidanceError, PinholeCamera, RgbFram
 use bytes::Bytes;
 
 use crate::BackendError;
+use crate::limits::{
+    MAX_ACTION_VALUES, MAX_ATTENTION_VALUES, MAX_BACKEND_CAMERAS, MAX_CAMERA_SIDE, MAX_GRID_TOKENS,
+    MAX_HEADS, MAX_LAYERS, MAX_NAME_BYTES, clip,
+};
 
 /// A decoded RGB8 image, row-major, top row first, interleaved, no padding. Cheap to clone:
 /// the pixels are reference-counted.
@@ -168,30 +172,97 @@ impl BackendInfo {
         self.cameras.iter().find(|c| c.name == name)
     }
 
-    /// Checks a description is usable: at least one camera, unique names, non-empty grids,
-    /// non-zero action shape.
+    /// Checks a description is usable and within the documented caps ([`crate::limits`]):
+    /// 1 to [`MAX_BACKEND_CAMERAS`] cameras with unique short names, token grids non-empty,
+    /// at most [`MAX_GRID_TOKENS`] tokens and no larger than a declared image size, a
+    /// non-zero action shape of at most [`MAX_ACTION_VALUES`] values. All arithmetic is
+    /// checked, so a hostile `Info` is refused here instead of sizing an allocation later.
     pub fn validate(&self) -> Result<(), BackendError> {
         let bad = |m: String| Err(BackendError::Internal(format!("backend info: {m}")));
+        for (what, v) in [("name", &self.name), ("version", &self.version)] {
+            if v.len() > MAX_NAME_BYTES {
+                return bad(format!("{what} is {} bytes, the limit is {MAX_NAME_BYTES}", v.len()));
+            }
+        }
         if self.cameras.is_empty() {
             return bad("lists no cameras".into());
+        }
+        if self.cameras.len() > MAX_BACKEND_CAMERAS {
+            return bad(format!(
+                "lists {} cameras, the limit is {MAX_BACKEND_CAMERAS}",
+                self.cameras.len()
+            ));
+        }
+        if self.num_layers > MAX_LAYERS {
+            return bad(format!(
+                "num_layers {} exceeds the limit of {MAX_LAYERS}",
+                self.num_layers
+            ));
         }
         for (i, c) in self.cameras.iter().enumerate() {
             if c.name.is_empty() {
                 return bad(format!("cameras[{i}].name is empty"));
             }
-            if self.cameras[..i].iter().any(|o| o.name == c.name) {
-                return bad(format!("camera {:?} is listed twice", c.name));
-            }
-            if c.tokens.grid_rows == 0 || c.tokens.grid_cols == 0 {
+            if c.name.len() > MAX_NAME_BYTES {
                 return bad(format!(
-                    "camera {:?} has an empty token grid {}x{}",
-                    c.name, c.tokens.grid_rows, c.tokens.grid_cols
+                    "cameras[{i}].name is {} bytes, the limit is {MAX_NAME_BYTES}",
+                    c.name.len()
+                ));
+            }
+            if self.cameras[..i].iter().any(|o| o.name == c.name) {
+                return bad(format!("camera {} is listed twice", clip(&c.name)));
+            }
+            let (rows, cols) = (c.tokens.grid_rows, c.tokens.grid_cols);
+            if rows == 0 || cols == 0 {
+                return bad(format!(
+                    "camera {} has an empty token grid {rows}x{cols}",
+                    clip(&c.name)
+                ));
+            }
+            if c.width > MAX_CAMERA_SIDE || c.height > MAX_CAMERA_SIDE {
+                return bad(format!(
+                    "camera {} declares {}x{} pixels, the limit is {MAX_CAMERA_SIDE} per side",
+                    clip(&c.name),
+                    c.width,
+                    c.height
+                ));
+            }
+            let tokens = u64::from(rows) * u64::from(cols);
+            if tokens > MAX_GRID_TOKENS {
+                return bad(format!(
+                    "camera {} has a {rows}x{cols} token grid = {tokens} tokens, the limit is \
+                     {MAX_GRID_TOKENS}",
+                    clip(&c.name)
+                ));
+            }
+            if (c.height != 0 && rows > c.height) || (c.width != 0 && cols > c.width) {
+                return bad(format!(
+                    "camera {} has a {rows}x{cols} token grid for a {}x{} image (more patches \
+                     than pixels)",
+                    clip(&c.name),
+                    c.width,
+                    c.height
+                ));
+            }
+            if u64::from(c.tokens.token_offset) + tokens > u64::from(u32::MAX) {
+                return bad(format!(
+                    "camera {} token_offset {} + {tokens} tokens overflows",
+                    clip(&c.name),
+                    c.tokens.token_offset
                 ));
             }
         }
         if self.action_dim == 0 || self.action_horizon == 0 {
             return bad(format!(
                 "action shape must be non-zero, got horizon {} x dim {}",
+                self.action_horizon, self.action_dim
+            ));
+        }
+        let values = u64::from(self.action_horizon) * u64::from(self.action_dim);
+        if values > MAX_ACTION_VALUES {
+            return bad(format!(
+                "action shape horizon {} x dim {} = {values} values exceeds the limit of \
+                 {MAX_ACTION_VALUES}",
                 self.action_horizon, self.action_dim
             ));
         }
@@ -219,8 +290,8 @@ impl ActionChunk {
                 self.horizon, self.dim, info.action_horizon, info.action_dim
             )));
         }
-        let expected = self.horizon as usize * self.dim as usize;
-        if self.values.len() != expected {
+        let expected = u64::from(self.horizon) * u64::from(self.dim);
+        if self.values.len() as u64 != expected {
             return Err(BackendError::Internal(format!(
                 "action chunk has {} values, expected {expected}",
                 self.values.len()
@@ -285,19 +356,52 @@ pub struct CameraAttention {
 }
 
 impl CameraAttention {
-    /// The head-averaged grid, checked against the camera's announced layout.
+    /// The head-averaged grid, checked against the camera's announced layout: at most
+    /// [`MAX_HEADS`] heads and exactly `heads × rows × cols` values (checked arithmetic, at
+    /// most [`MAX_ATTENTION_VALUES`]) before anything is averaged.
     pub fn grid(&self, layout: &TokenLayout) -> Result<AttentionGrid, GuidanceError> {
         if (self.grid_rows, self.grid_cols) != (layout.grid_rows, layout.grid_cols) {
             return Err(GuidanceError::new(
                 "attention",
                 format!(
-                    "camera {:?}: grid is {}x{} but the backend announced {}x{}",
-                    self.camera, self.grid_rows, self.grid_cols, layout.grid_rows, layout.grid_cols
+                    "camera {}: grid is {}x{} but the backend announced {}x{}",
+                    clip(&self.camera),
+                    self.grid_rows,
+                    self.grid_cols,
+                    layout.grid_rows,
+                    layout.grid_cols
+                ),
+            ));
+        }
+        let heads = self.heads.max(1);
+        if heads > MAX_HEADS {
+            return Err(GuidanceError::new(
+                "attention",
+                format!(
+                    "camera {}: {heads} heads exceed the limit of {MAX_HEADS}",
+                    clip(&self.camera)
+                ),
+            ));
+        }
+        let expected = u64::from(heads)
+            .checked_mul(u64::from(self.grid_rows))
+            .and_then(|v| v.checked_mul(u64::from(self.grid_cols)))
+            .filter(|&v| v <= MAX_ATTENTION_VALUES);
+        if expected != Some(self.values.len() as u64) {
+            return Err(GuidanceError::new(
+                "attention",
+                format!(
+                    "camera {}: {} values for {heads} heads x {}x{} (at most \
+                     {MAX_ATTENTION_VALUES} values)",
+                    clip(&self.camera),
+                    self.values.len(),
+                    self.grid_rows,
+                    self.grid_cols
                 ),
             ));
         }
         AttentionGrid::from_heads(
-            self.heads.max(1) as usize,
+            heads as usize,
             self.grid_rows as usize,
             self.grid_cols as usize,
             &self.values,
@@ -366,5 +470,51 @@ mod tests {
         assert_eq!(a.grid(&layout).unwrap().values(), &[2.0, 3.0, 4.0, 5.0]);
         let wrong = CameraAttention { grid_rows: 1, grid_cols: 4, ..a };
         assert!(wrong.grid(&layout).unwrap_err().reason.contains("announced 2x2"));
+    }
+
+    #[test]
+    fn hostile_info_is_refused() {
+        let huge = |rows: u32, cols: u32| {
+            let mut i = info();
+            i.cameras[0].width = 0;
+            i.cameras[0].height = 0;
+            i.cameras[0].tokens.grid_rows = rows;
+            i.cameras[0].tokens.grid_cols = cols;
+            i.validate().unwrap_err().to_string()
+        };
+        assert!(huge(1 << 24, 1 << 24).contains("limit is 65536"), "{}", huge(1 << 24, 1 << 24));
+        assert!(huge(u32::MAX, u32::MAX).contains("tokens"));
+        let mut i = info();
+        i.cameras[0].tokens.grid_rows = 8;
+        assert!(i.validate().unwrap_err().to_string().contains("more patches than pixels"));
+        let mut i = info();
+        (i.action_horizon, i.action_dim) = (u32::MAX, u32::MAX);
+        assert!(i.validate().unwrap_err().to_string().contains("exceeds the limit"));
+        let mut i = info();
+        i.cameras[0].tokens.token_offset = u32::MAX;
+        assert!(i.validate().unwrap_err().to_string().contains("overflows"));
+        let mut i = info();
+        i.cameras[0].name = "x".repeat(10_000);
+        let e = i.validate().unwrap_err().to_string();
+        assert!(e.len() < 200, "{e}");
+    }
+
+    #[test]
+    fn attention_sizes_that_wrap_are_refused() {
+        // 2^24 heads x 2^20 x 2^20 wraps to 0 in 64-bit usize arithmetic.
+        let layout = TokenLayout { grid_rows: 1 << 20, grid_cols: 1 << 20, token_offset: 0 };
+        let a = CameraAttention {
+            camera: "a".into(),
+            heads: 1 << 24,
+            grid_rows: 1 << 20,
+            grid_cols: 1 << 20,
+            values: Vec::new(),
+        };
+        assert!(a.grid(&layout).unwrap_err().reason.contains("limit of 1024"));
+        let a = CameraAttention { heads: 4, ..a };
+        assert!(a.grid(&layout).unwrap_err().reason.contains("0 values for 4 heads"));
+        let layout = TokenLayout { grid_rows: 1 << 31, grid_cols: 1 << 31, token_offset: 0 };
+        let a = CameraAttention { grid_rows: 1 << 31, grid_cols: 1 << 31, ..a };
+        assert!(a.grid(&layout).is_err());
     }
 }

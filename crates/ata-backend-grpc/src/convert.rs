@@ -7,7 +7,7 @@ use std::io::Cursor;
 use ata_backend_core::{
     ActionChunk, BackendInfo, CallContext, CameraAttention, CameraInput, CameraSpec, EefPose,
     GuidanceError, ImageTransform, Observation, Orientation, PinholeCamera, RgbImage, RobotState,
-    TokenLayout,
+    TokenLayout, clip,
 };
 use ata_guidance::{CameraPose, Intrinsics};
 use ata_proto::v1 as pb;
@@ -62,7 +62,7 @@ pub fn observation_from_proto(obs: pb::Observation, limits: &DecodeLimits) -> Re
         if cameras.iter().any(|c| c.name == camera.name) {
             return Err(err(
                 format!("{at}.name"),
-                format!("camera {:?} appears more than once", camera.name),
+                format!("camera {} appears more than once", clip(&camera.name)),
             ));
         }
         cameras.push(camera);
@@ -101,6 +101,111 @@ fn check_pixels(width: u32, height: u32, limits: &DecodeLimits) -> Result<()> {
     Ok(())
 }
 
+/// Checks a wire observation against the limits and the backend's cameras before any image
+/// is decoded: the frame count, every name known to the backend and unique, every required
+/// camera present, and each frame's size (declared for RAW_RGB8, read from the PNG or JPEG
+/// header otherwise) within `max_pixels` and equal to the size the backend expects. A frame
+/// that would be refused after decoding is then refused without its decoding cost. Error
+/// fields are relative to the observation.
+pub fn precheck_observation(
+    obs: &pb::Observation,
+    info: &BackendInfo,
+    limits: &DecodeLimits,
+) -> Result<()> {
+    if obs.cameras.len() > limits.max_cameras {
+        return Err(err(
+            "cameras",
+            format!(
+                "{} camera frames exceed the limit of {} per observation",
+                obs.cameras.len(),
+                limits.max_cameras
+            ),
+        ));
+    }
+    for (i, frame) in obs.cameras.iter().enumerate() {
+        let at = format!("cameras[{i}]");
+        if frame.name.is_empty() {
+            return Err(err(format!("{at}.name"), "is required"));
+        }
+        if obs.cameras[..i].iter().any(|c| c.name == frame.name) {
+            return Err(err(
+                format!("{at}.name"),
+                format!("camera {} appears more than once", clip(&frame.name)),
+            ));
+        }
+        let Some(spec) = info.camera(&frame.name) else {
+            let known: Vec<_> = info.cameras.iter().map(|c| c.name.as_str()).collect();
+            return Err(err(
+                format!("{at}.name"),
+                format!(
+                    "unknown camera {}; the backend has: {}",
+                    clip(&frame.name),
+                    known.join(", ")
+                ),
+            ));
+        };
+        let Some(image) = &frame.image else { continue };
+        let Some((w, h)) = declared_size(image) else { continue };
+        check_pixels(w, h, limits).map_err(|e| e.within(&format!("{at}.image")))?;
+        if (spec.width != 0 && spec.width != w) || (spec.height != 0 && spec.height != h) {
+            return Err(err(
+                format!("{at}.image"),
+                format!(
+                    "frame is {w}x{h} but the backend expects {}x{} for camera {}",
+                    spec.width,
+                    spec.height,
+                    clip(&frame.name)
+                ),
+            ));
+        }
+    }
+    if let Some(missing) =
+        info.cameras.iter().find(|c| c.required && !obs.cameras.iter().any(|f| f.name == c.name))
+    {
+        return Err(err(
+            "cameras",
+            format!("camera {} is required by the backend", clip(&missing.name)),
+        ));
+    }
+    Ok(())
+}
+
+/// The size of a wire image without decoding it: RAW_RGB8's declared size, or the size in a
+/// PNG or JPEG header (`None` when unknown or unreadable: the decoder reports that).
+fn declared_size(image: &pb::Image) -> Option<(u32, u32)> {
+    let (w, h) = match pb::ImageEncoding::try_from(image.encoding).ok()? {
+        // A byte count that does not match is reported by the decode, on `data`.
+        pb::ImageEncoding::RawRgb8
+            if image.data.len() as u64 == u64::from(image.width) * u64::from(image.height) * 3 =>
+        {
+            (image.width, image.height)
+        }
+        pb::ImageEncoding::RawRgb8 => return None,
+        pb::ImageEncoding::Png => {
+            let d = header(|| image::codecs::png::PngDecoder::new(Cursor::new(&image.data[..])))?;
+            d.dimensions()
+        }
+        pb::ImageEncoding::Jpeg => {
+            let d = header(|| image::codecs::jpeg::JpegDecoder::new(Cursor::new(&image.data[..])))?;
+            d.dimensions()
+        }
+        pb::ImageEncoding::Unspecified => return None,
+    };
+    (w > 0 && h > 0).then_some((w, h))
+}
+
+fn header<D>(open: impl FnOnce() -> image::ImageResult<D>) -> Option<D> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(open)).ok()?.ok()
+}
+
+/// Whether decoding this wire observation costs more than a copy (it holds PNG or JPEG
+/// frames): such observations are decoded on a blocking thread, off the async workers.
+pub fn needs_decoding(obs: &pb::Observation) -> bool {
+    obs.cameras
+        .iter()
+        .any(|c| c.image.as_ref().is_some_and(|i| i.encoding != pb::ImageEncoding::RawRgb8 as i32))
+}
+
 /// Checks a decoded observation against the backend's cameras: every frame names a known
 /// camera, has the size the backend expects, and every required camera is present. Error
 /// fields are relative to the observation (`cameras[1].name`, `cameras[0].image`, `cameras`).
@@ -111,7 +216,11 @@ pub fn check_observation(obs: &Observation, info: &BackendInfo) -> Result<()> {
             let known: Vec<_> = info.cameras.iter().map(|c| c.name.as_str()).collect();
             return Err(err(
                 format!("cameras[{i}].name"),
-                format!("unknown camera {:?}; the backend has: {}", cam.name, known.join(", ")),
+                format!(
+                    "unknown camera {}; the backend has: {}",
+                    clip(&cam.name),
+                    known.join(", ")
+                ),
             ));
         };
         let (w, h) = (cam.image.width(), cam.image.height());
@@ -119,8 +228,10 @@ pub fn check_observation(obs: &Observation, info: &BackendInfo) -> Result<()> {
             return Err(err(
                 format!("cameras[{i}].image"),
                 format!(
-                    "frame is {w}x{h} but the backend expects {}x{} for camera {:?}",
-                    spec.width, spec.height, cam.name
+                    "frame is {w}x{h} but the backend expects {}x{} for camera {}",
+                    spec.width,
+                    spec.height,
+                    clip(&cam.name)
                 ),
             ));
         }
@@ -129,7 +240,7 @@ pub fn check_observation(obs: &Observation, info: &BackendInfo) -> Result<()> {
     {
         return Err(err(
             "cameras",
-            format!("camera {:?} is required by the backend", missing.name),
+            format!("camera {} is required by the backend", clip(&missing.name)),
         ));
     }
     Ok(())
@@ -172,12 +283,25 @@ pub fn image_from_proto(image: pb::Image, limits: &DecodeLimits) -> Result<RgbIm
             let name = if encoding == pb::ImageEncoding::Jpeg { "JPEG" } else { "PNG" };
             let cursor = Cursor::new(&image.data[..]);
             let decoded = if encoding == pb::ImageEncoding::Jpeg {
+                if !ends_with_eoi(&image.data) {
+                    return Err(err(
+                        "data",
+                        "not a valid JPEG: it does not end with an EOI marker (FF D9): truncated?",
+                    ));
+                }
                 let d = guarded(name, || image::codecs::jpeg::JpegDecoder::new(cursor))?;
                 let (dw, dh) = d.dimensions();
                 check_decoded(dw, dh, w, h, limits)?;
                 guarded(name, || DynamicImage::from_decoder(d))?
             } else {
                 let d = guarded(name, || image::codecs::png::PngDecoder::new(cursor))?;
+                let color = d.color_type();
+                if color.bytes_per_pixel() > color.channel_count() {
+                    return Err(err(
+                        "data",
+                        format!("PNG with {color:?} pixels: only 8-bit PNGs are accepted"),
+                    ));
+                }
                 let (dw, dh) = d.dimensions();
                 check_decoded(dw, dh, w, h, limits)?;
                 guarded(name, || DynamicImage::from_decoder(d))?
@@ -197,6 +321,13 @@ fn guarded<T>(name: &str, step: impl FnOnce() -> image::ImageResult<T>) -> Resul
         Ok(Err(e)) => Err(err("data", format!("not a valid {name}: {e}"))),
         Err(_) => Err(err("data", format!("not a valid {name}: its decoder gave up on it"))),
     }
+}
+
+/// Whether a JPEG file ends with its End Of Image marker (trailing zero padding allowed): a
+/// cut-off file is refused instead of decoded with its missing rows filled in.
+fn ends_with_eoi(data: &[u8]) -> bool {
+    let end = data.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
+    data[..end].ends_with(&[0xff, 0xd9])
 }
 
 fn check_decoded(dw: u32, dh: u32, w: u32, h: u32, limits: &DecodeLimits) -> Result<()> {
@@ -251,7 +382,7 @@ fn state_from_proto(s: pb::RobotState) -> Result<RobotState> {
     finite_vec("joint_positions", &s.joint_positions)?;
     let mut extra = BTreeMap::new();
     for (k, v) in s.extra {
-        finite_vec(&format!("extra[{k:?}]"), &v.values)?;
+        finite_vec(&format!("extra[{}]", clip(&k)), &v.values)?;
         extra.insert(k, v.values);
     }
     Ok(RobotState { eef, gripper: s.gripper, joint_positions: s.joint_positions, extra })

@@ -13,6 +13,7 @@
 mod client;
 pub mod convert;
 pub mod deadline;
+pub mod listen;
 pub mod net;
 mod server;
 mod status;

@@ -13,6 +13,7 @@ use ata_backend_grpc::convert::{
     predict_response_from_proto,
 };
 use ata_backend_grpc::{GrpcBackendOptions, call_with_retries, status_to_error};
+use ata_proto::codec::WireLimits;
 use ata_proto::v1 as pb;
 use bytes::Bytes;
 use prost::Message;
@@ -184,7 +185,7 @@ impl IpcBackend {
         }
     }
 
-    async fn call<Req: Message, Resp: Message + Default>(
+    async fn call<Req: Message, Resp: Message + Default + WireLimits>(
         &self,
         method: Method,
         message: &Req,
@@ -213,6 +214,9 @@ impl IpcBackend {
             }
         })
         .await?;
+        Resp::check_wire(&reply).map_err(|s| {
+            BackendError::Internal(format!("{} reply: {}", method.name(), s.message()))
+        })?;
         Resp::decode(&mut reply).map_err(|e| {
             BackendError::Internal(format!("{} reply: malformed protobuf: {e}", method.name()))
         })

@@ -193,7 +193,8 @@ async fn dispatch(service: &BackendService, header: Header, body: Bytes) -> Resu
     }
 }
 
-fn decode<M: Message + Default>(body: Bytes) -> Result<M, Status> {
+fn decode<M: Message + Default + ata_proto::codec::WireLimits>(body: Bytes) -> Result<M, Status> {
+    M::check_wire(&body)?;
     M::decode(body)
         .map_err(|e| Status::invalid_argument(format!("request: malformed protobuf: {e}")))
 }

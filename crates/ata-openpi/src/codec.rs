@@ -385,8 +385,108 @@ pub fn kind(v: &ValueRef<'_>) -> &'static str {
     }
 }
 
-/// Decodes one msgpack message (the whole frame must be one value).
+/// Most msgpack values (containers, keys and scalars together) one message may hold. An
+/// openpi observation is a dict of a few numpy arrays (4 values each) and short lists; the
+/// cap keeps a message of tiny values (a 4 MiB list of nils is 4M values, ~260 MiB decoded)
+/// from costing more than ~2 MiB of decoded values.
+pub const MAX_VALUES: usize = 1 << 16;
+
+/// Deepest nesting of containers accepted.
+pub const MAX_DEPTH: usize = 32;
+
+/// Walks the msgpack bytes without decoding or allocating them per value: one value, at
+/// most `max_values` values, at most [`MAX_DEPTH`] levels, every declared length within the
+/// bytes left. Returns the first marker byte.
+fn scan(message: &[u8], max_values: usize) -> Result<u8, CodecError> {
+    let bad = |m: String| err("message", m);
+    let first = *message.first().ok_or_else(|| bad("empty message".into()))?;
+    let mut at = 0usize;
+    // Values still expected in each open container (the outermost: the one message value).
+    let mut open: Vec<u64> = vec![1];
+    let mut seen = 0usize;
+    let need = |at: usize, n: u64| -> Result<usize, CodecError> {
+        usize::try_from(n)
+            .ok()
+            .and_then(|n| at.checked_add(n))
+            .filter(|&end| end <= message.len())
+            .ok_or_else(|| {
+                bad(format!("not valid msgpack: a length at byte {at} runs past the end"))
+            })
+    };
+    let be = |bytes: &[u8]| bytes.iter().fold(0u64, |v, &b| (v << 8) | u64::from(b));
+    while let Some(left) = open.last_mut() {
+        if *left == 0 {
+            open.pop();
+            continue;
+        }
+        *left -= 1;
+        seen += 1;
+        if seen > max_values {
+            return Err(bad(format!("more than {max_values} msgpack values in one message")));
+        }
+        let marker = *message.get(at).ok_or_else(|| bad("not valid msgpack: truncated".into()))?;
+        at += 1;
+        // (payload bytes to skip, length-field bytes, items of a container)
+        let (skip, len_bytes, items): (u64, usize, u64) = match marker {
+            0x00..=0x7f | 0xe0..=0xff | 0xc0 | 0xc2 | 0xc3 => (0, 0, 0),
+            0x80..=0x8f => (0, 0, 2 * u64::from(marker & 0x0f)),
+            0x90..=0x9f => (0, 0, u64::from(marker & 0x0f)),
+            0xa0..=0xbf => (u64::from(marker & 0x1f), 0, 0),
+            0xc4 | 0xd9 => (0, 1, 0),
+            0xc5 | 0xda => (0, 2, 0),
+            0xc6 | 0xdb => (0, 4, 0),
+            0xc7 => (1, 1, 0),
+            0xc8 => (1, 2, 0),
+            0xc9 => (1, 4, 0),
+            0xca | 0xce | 0xd2 => (4, 0, 0),
+            0xcb | 0xcf | 0xd3 => (8, 0, 0),
+            0xcc | 0xd0 => (1, 0, 0),
+            0xcd | 0xd1 => (2, 0, 0),
+            0xd4 => (2, 0, 0),
+            0xd5 => (3, 0, 0),
+            0xd6 => (5, 0, 0),
+            0xd7 => (9, 0, 0),
+            0xd8 => (17, 0, 0),
+            0xdc => (0, 2, u64::MAX),
+            0xdd => (0, 4, u64::MAX),
+            0xde => (0, 2, u64::MAX - 1),
+            0xdf => (0, 4, u64::MAX - 1),
+            0xc1 => {
+                return Err(bad(format!("not valid msgpack: reserved byte 0xc1 at {}", at - 1)));
+            }
+        };
+        let (skip, items) = if len_bytes > 0 {
+            let end = need(at, len_bytes as u64)?;
+            let n = be(&message[at..end]);
+            at = end;
+            match items {
+                u64::MAX => (0, n),
+                m if m == u64::MAX - 1 => (0, 2 * n),
+                _ => (skip + n, 0),
+            }
+        } else {
+            (skip, items)
+        };
+        at = need(at, skip)?;
+        if items > 0 {
+            // Every item takes at least one byte.
+            need(at, items)?;
+            if open.len() >= MAX_DEPTH {
+                return Err(bad(format!("nesting deeper than {MAX_DEPTH} levels")));
+            }
+            open.push(items);
+        }
+    }
+    if at != message.len() {
+        return Err(bad(format!("{} trailing bytes after the msgpack value", message.len() - at)));
+    }
+    Ok(first)
+}
+
+/// Decodes one msgpack message (the whole frame must be one value, of at most
+/// [`MAX_VALUES`] values); its size is checked before anything is allocated for it.
 pub fn decode(message: &[u8]) -> Result<ValueRef<'_>, CodecError> {
+    scan(message, MAX_VALUES)?;
     let mut rd = message;
     let v = rmpv::decode::read_value_ref(&mut rd)
         .map_err(|e| err("message", format!("not valid msgpack: {e}")))?;
@@ -394,6 +494,16 @@ pub fn decode(message: &[u8]) -> Result<ValueRef<'_>, CodecError> {
         return Err(err("message", format!("{} trailing bytes after the msgpack value", rd.len())));
     }
     Ok(v)
+}
+
+/// [`decode`] for an observation: the message must be a dict, which is checked on its first
+/// byte, before anything else.
+pub fn decode_observation(message: &[u8]) -> Result<ValueRef<'_>, CodecError> {
+    match message.first() {
+        Some(0x80..=0x8f | 0xde | 0xdf) => decode(message),
+        Some(_) => Err(err("message", "the observation must be a dict (a msgpack map)")),
+        None => Err(err("message", "empty message")),
+    }
 }
 
 /// An encoded numpy array of `float32` values with `shape`, as openpi's client decodes it.
@@ -527,5 +637,36 @@ mod tests {
         assert!(m.iter().all(|(k, _)| matches!(k, ValueRef::Binary(_))));
         assert_eq!(shape_str(&[3]), "(3,)");
         assert_eq!(shape_str(&[224, 224, 3]), "(224, 224, 3)");
+    }
+
+    #[test]
+    fn sizes_are_checked_before_decoding() {
+        // A 4 MiB list of nils: refused by the value count, without decoding it.
+        let mut nils = vec![0xdd];
+        nils.extend_from_slice(&(4u32 << 20).to_be_bytes());
+        nils.resize(nils.len() + (4 << 20), 0xc0);
+        let e = decode(&nils).unwrap_err();
+        assert!(e.message.contains("more than 65536 msgpack values"), "{e}");
+        assert!(decode_observation(&nils).unwrap_err().message.contains("must be a dict"));
+        // A declared length past the end.
+        assert!(
+            decode(&[0xdd, 0xff, 0xff, 0xff, 0xff, 0xc0]).unwrap_err().message.contains("past")
+        );
+        assert!(decode(&[0xc6, 0xff, 0xff, 0xff, 0xff]).unwrap_err().message.contains("past"));
+        // Deep nesting.
+        let deep = vec![0x91; 100];
+        assert!(decode(&deep).unwrap_err().message.contains("nesting"));
+        // Every marker kind is walked like rmpv reads it.
+        let v = str_map(vec![
+            ("a", f32_array(&[2], &[1.0, 2.0])),
+            ("b", Value::from(-3i64)),
+            ("c", Value::from(1u64 << 40)),
+            ("d", Value::F64(0.5)),
+            ("e", Value::Ext(3, vec![1, 2, 3, 4, 5, 6, 7])),
+            ("f", Value::Array(vec![Value::Nil; 20])),
+        ]);
+        let mut bytes = Vec::new();
+        rmpv::encode::write_value(&mut bytes, &v).unwrap();
+        assert!(decode_observation(&bytes).is_ok());
     }
 }

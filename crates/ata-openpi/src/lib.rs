@@ -11,6 +11,7 @@ pub mod codec;
 pub mod mapping;
 pub mod server;
 
+pub use ata_backend_grpc::listen::ListenLimits;
 pub use mapping::{CameraKey, CameraParamsConfig, Mapper, OpenpiConfig, StateKey};
 /// The msgpack value types of replies and metadata.
 pub use rmpv;

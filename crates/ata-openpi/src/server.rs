@@ -13,6 +13,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use async_trait::async_trait;
+use ata_backend_grpc::listen::{Acceptor, ListenLimits, http1};
 use bytes::Bytes;
 use futures_util::{SinkExt, StreamExt};
 use http_body_util::Full;
@@ -87,6 +88,9 @@ pub struct ServerOptions {
     /// When set, the websocket upgrade must carry `Authorization: Api-Key <token>` (what
     /// `WebsocketClientPolicy(api_key=...)` sends) or `Bearer <token>`; `/healthz` stays open.
     pub token: Option<Arc<[u8]>>,
+    /// Connection cap and timeouts of the listener (its idle timeout also ends a websocket
+    /// episode whose controller went quiet).
+    pub listen: ListenLimits,
 }
 
 impl std::fmt::Debug for ServerOptions {
@@ -94,6 +98,7 @@ impl std::fmt::Debug for ServerOptions {
         f.debug_struct("ServerOptions")
             .field("max_message_bytes", &self.max_message_bytes)
             .field("token", &self.token.is_some())
+            .field("listen", &self.listen)
             .finish()
     }
 }
@@ -320,7 +325,7 @@ async fn step<P: Policy>(
     data: &[u8],
     cameras: &[String],
 ) -> Result<Vec<(String, Value)>, String> {
-    let value = codec::decode(data).map_err(|e| format!("bad observation: {e}"))?;
+    let value = codec::decode_observation(data).map_err(|e| format!("bad observation: {e}"))?;
     let observation =
         shared.mapper.map(&value, cameras).map_err(|e| format!("bad observation: {e}"))?;
     let reply = shared.policy.infer(episode, observation).await?;
@@ -338,26 +343,19 @@ pub async fn serve<P: Policy>(
     options: ServerOptions,
     shutdown: watch::Receiver<bool>,
 ) {
+    let limits = options.listen;
     let shared = Arc::new(Shared { policy, mapper, options, shutdown: shutdown.clone() });
+    let mut acceptor = Acceptor::new(listener, "openpi", limits);
     let mut stop = shutdown;
     loop {
-        let accepted = tokio::select! {
-            a = listener.accept() => a,
+        let (stream, _peer) = tokio::select! {
+            a = acceptor.accept() => a,
             _ = until_true(&mut stop) => return,
         };
-        let (stream, _peer) = match accepted {
-            Ok(a) => a,
-            Err(e) => {
-                tracing::warn!(error = %e, "openpi accept failed");
-                tokio::time::sleep(Duration::from_millis(50)).await;
-                continue;
-            }
-        };
-        let _ = stream.set_nodelay(true);
         let shared = Arc::clone(&shared);
         tokio::spawn(async move {
             let service = service_fn(move |req| handle(Arc::clone(&shared), req));
-            if let Err(e) = hyper::server::conn::http1::Builder::new()
+            if let Err(e) = http1(limits.first_bytes_within)
                 .serve_connection(TokioIo::new(stream), service)
                 .with_upgrades()
                 .await

@@ -70,6 +70,7 @@ async fn start(
     let options = ServerOptions {
         max_message_bytes: 1 << 20,
         token: token.map(|t| Arc::from(t.as_bytes().to_vec().into_boxed_slice())),
+        listen: ata_openpi::ListenLimits::HTTP,
     };
     let (tx, rx) = tokio::sync::watch::channel(false);
     tokio::spawn(ata_openpi::serve(listener, Arc::clone(&policy), mapper, options, rx));

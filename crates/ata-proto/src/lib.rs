@@ -1,8 +1,10 @@
 //! Generated gRPC code for the `ata.v1` protocol, and its encoded file descriptor set.
-#![allow(missing_docs, clippy::all)]
+
+pub mod codec;
 
 /// The `ata.v1` package: the controller-facing `AtaService`, the backend-facing
 /// `PolicyBackend` and their messages.
+#[allow(missing_docs, clippy::all)]
 pub mod v1 {
     tonic::include_proto!("ata.v1");
 }

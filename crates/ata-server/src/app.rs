@@ -289,7 +289,10 @@ fn with_overrides(
     match overrides {
         Some(o) => Ok(Arc::new(
             default
-                .with(&Overrides::from(o), info)
+                .with(
+                    &Overrides::try_from(o).map_err(|e| ServeError::from_field(e, "overrides"))?,
+                    info,
+                )
                 .map_err(|e| ServeError::from_field(e, "overrides"))?,
         )),
         None => Ok(default),

@@ -469,8 +469,12 @@ impl Config {
         if self.max_pixels == 0 {
             bail!("max_pixels: must be > 0");
         }
-        if self.max_cameras == 0 {
-            bail!("max_cameras: must be > 0");
+        if self.max_cameras == 0 || self.max_cameras > ata_proto::codec::MAX_WIRE_ENTRIES {
+            bail!(
+                "max_cameras: must be 1..={} (the wire limit), got {}",
+                ata_proto::codec::MAX_WIRE_ENTRIES,
+                self.max_cameras
+            );
         }
         if self.max_in_flight == 0 {
             bail!("max_in_flight: must be > 0");

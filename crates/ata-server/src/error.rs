@@ -3,6 +3,10 @@
 use ata_backend_core::{BackendError, GuidanceError};
 use tonic::{Code, Status};
 
+/// Longest message of a status the middleware answers, bytes (what a message quotes from
+/// the request is cut shorter still, see [`ata_backend_core::clip`]).
+pub const MAX_STATUS_MESSAGE: usize = 1024;
+
 /// Every way a middleware call can fail. [`ServeError::code`] is the only mapping to gRPC codes.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ServeError {
@@ -76,9 +80,15 @@ impl ServeError {
         }
     }
 
-    /// The gRPC status sent to the controller.
+    /// The gRPC status sent to the controller; its message is at most
+    /// [`MAX_STATUS_MESSAGE`] bytes (clients refuse oversized `grpc-message` headers).
     pub fn to_status(&self) -> Status {
-        Status::new(self.code(), self.to_string())
+        Status::new(self.code(), self.message())
+    }
+
+    /// The error's text, at most [`MAX_STATUS_MESSAGE`] bytes.
+    pub fn message(&self) -> String {
+        ata_backend_core::limits::truncate_message(&self.to_string(), MAX_STATUS_MESSAGE)
     }
 }
 

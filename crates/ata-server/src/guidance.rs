@@ -2,7 +2,7 @@
 
 use std::time::Duration;
 
-use ata_backend_core::{BackendInfo, GuidanceError};
+use ata_backend_core::{BackendInfo, GuidanceError, clip};
 use ata_guidance::{ActionCone, AttentionFrequency, AttentionMap, BlurSchedule, Schedule, preset};
 use ata_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
@@ -43,14 +43,27 @@ pub struct Overrides {
     pub blur: Option<String>,
 }
 
-impl From<&pb::GuidanceOverrides> for Overrides {
-    fn from(o: &pb::GuidanceOverrides) -> Self {
+impl TryFrom<&pb::GuidanceOverrides> for Overrides {
+    type Error = GuidanceError;
+
+    /// The wire overrides; an unknown `fail_mode` value is refused like an unknown encoding.
+    fn try_from(o: &pb::GuidanceOverrides) -> Result<Self, GuidanceError> {
         let fail_mode = match pb::FailMode::try_from(o.fail_mode) {
             Ok(pb::FailMode::Open) => Some(FailMode::Open),
             Ok(pb::FailMode::Closed) => Some(FailMode::Closed),
-            _ => None,
+            Ok(pb::FailMode::Unspecified) => None,
+            Err(_) => {
+                return Err(GuidanceError::new(
+                    "fail_mode",
+                    format!(
+                        "unknown value {}: must be FAIL_MODE_UNSPECIFIED (0, keep the default), \
+                         FAIL_MODE_OPEN (1) or FAIL_MODE_CLOSED (2)",
+                        o.fail_mode
+                    ),
+                ));
+            }
         };
-        Self {
+        Ok(Self {
             preset: o.preset.clone(),
             attention_freq: o.attention_freq.clone(),
             layer: o.layer,
@@ -61,7 +74,7 @@ impl From<&pb::GuidanceOverrides> for Overrides {
             alpha_deg: o.alpha_deg,
             z_depth: o.z_depth,
             blur: o.blur.clone(),
-        }
+        })
     }
 }
 
@@ -143,6 +156,11 @@ fn parse_blur(text: &str) -> Result<BlurSchedule, GuidanceError> {
     }
 }
 
+/// The list of presets from the guidance core's error, without the name it echoes.
+fn preset_names(reason: &str) -> &str {
+    reason.rfind("; ").map_or("see GuidanceOverrides.preset", |i| &reason[i + 2..])
+}
+
 fn freq_text(f: AttentionFrequency) -> String {
     match f {
         AttentionFrequency::Never => "never".into(),
@@ -177,12 +195,31 @@ impl Guidance {
             if name == "none" {
                 g.schedule = Schedule::BASELINE;
             } else {
-                g.schedule = preset(name)?.schedule;
+                g.schedule = preset(name)
+                    .map_err(|e| {
+                        GuidanceError::new(
+                            "preset",
+                            format!("unknown preset {}; {}", clip(name), preset_names(&e.reason)),
+                        )
+                    })?
+                    .schedule;
             }
             g.preset = name.clone();
         }
         if let Some(f) = &o.attention_freq {
-            g.schedule.attention = AttentionFrequency::parse(f)?;
+            // `0` would parse as `never`; the protocol documents a positive integer.
+            if f.trim() == "0" {
+                return Err(GuidanceError::new(
+                    "attention_freq",
+                    "must be `never`, `once` or a positive integer, got \"0\" (use `never`)",
+                ));
+            }
+            g.schedule.attention = AttentionFrequency::parse(f).map_err(|_| {
+                GuidanceError::new(
+                    "attention_freq",
+                    format!("must be `never`, `once` or a positive integer, got {}", clip(f)),
+                )
+            })?;
         }
         if let Some(layer) = o.layer {
             g.schedule.layer = layer;
@@ -233,11 +270,17 @@ impl Guidance {
             ));
         }
         for (i, c) in self.cameras.iter().enumerate() {
+            if self.cameras[..i].contains(c) {
+                return Err(GuidanceError::new(
+                    format!("cameras[{i}]"),
+                    format!("camera {} is listed more than once", clip(c)),
+                ));
+            }
             if info.camera(c).is_none() {
                 let known: Vec<_> = info.cameras.iter().map(|c| c.name.as_str()).collect();
                 return Err(GuidanceError::new(
                     format!("cameras[{i}]"),
-                    format!("unknown camera {c:?}; the backend has: {}", known.join(", ")),
+                    format!("unknown camera {}; the backend has: {}", clip(c), known.join(", ")),
                 ));
             }
         }

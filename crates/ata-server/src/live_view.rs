@@ -11,6 +11,9 @@
 //!
 //! Endpoints: `GET /` (the page, HTML + JS embedded, no external resources),
 //! `GET /api/episodes` (JSON), `GET /api/episodes/{id}/{camera}/{frame|attention|action|guided}.png`.
+//! `{id}` is the episode's [view id](LiveView::view_id), never its episode id. With a bearer
+//! token configured, every endpoint needs it (`Authorization: Bearer`, or Basic with the
+//! token as password: a browser asks for it).
 
 use std::collections::{BTreeMap, HashMap};
 use std::convert::Infallible;
@@ -30,7 +33,10 @@ use serde_json::{Value, json};
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 
+use ata_backend_grpc::listen::{Acceptor, ListenLimits, http1};
+
 use crate::app::App;
+use crate::auth::BearerAuth;
 use crate::pipeline::{StepReport, Strategy};
 
 /// Most episodes whose snapshot is kept.
@@ -135,6 +141,8 @@ struct Snapshot {
 pub struct LiveView {
     episodes: Mutex<HashMap<String, Snapshot>>,
     started: Instant,
+    /// Keys of the view ids (random per process, see [`LiveView::view_id`]).
+    ids: std::hash::RandomState,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -170,7 +178,20 @@ impl Default for LiveView {
 impl LiveView {
     /// An empty view.
     pub fn new() -> Self {
-        Self { episodes: Mutex::new(HashMap::new()), started: Instant::now() }
+        Self {
+            episodes: Mutex::new(HashMap::new()),
+            started: Instant::now(),
+            ids: std::hash::RandomState::new(),
+        }
+    }
+
+    /// The id the page shows for `episode_id`: SipHash-1-3 of it under 128 random bits drawn
+    /// when the server starts, as 16 hex digits. It names the episode on the page and in its
+    /// image URLs but is not its episode id, so reading the page does not let anyone act on
+    /// or end another controller's episode.
+    pub fn view_id(&self, episode_id: &str) -> String {
+        use std::hash::BuildHasher;
+        format!("{:016x}", self.ids.hash_one(episode_id))
     }
 
     /// Stores step `report.step` of `episode_id` (stateless calls, with an empty id, are not
@@ -291,12 +312,13 @@ impl LiveView {
     pub fn json(&self, summary: impl Fn(&str) -> Option<Value>) -> Value {
         let mut map = lock(&self.episodes);
         map.retain(|id, _| summary(id).is_some());
-        let mut episodes: Vec<(&String, &Snapshot)> = map.iter().collect();
-        episodes.sort_by(|a, b| a.0.cmp(b.0));
+        let mut episodes: Vec<(String, &String, &Snapshot)> =
+            map.iter().map(|(id, s)| (self.view_id(id), id, s)).collect();
+        episodes.sort_by(|a, b| a.0.cmp(&b.0));
         let step = |k: &Option<Kept>| k.as_ref().map(|k| k.step);
         let list: Vec<Value> = episodes
             .into_iter()
-            .map(|(id, s)| {
+            .map(|(view_id, id, s)| {
                 let cameras: Vec<Value> = s
                     .cameras
                     .iter()
@@ -313,7 +335,7 @@ impl LiveView {
                     })
                     .collect();
                 json!({
-                    "id": id,
+                    "id": view_id,
                     "step": s.step,
                     "seq": s.seq,
                     "age_ms": s.updated.elapsed().as_millis() as u64,
@@ -326,12 +348,18 @@ impl LiveView {
         json!({"uptime_s": self.started.elapsed().as_secs(), "episodes": list})
     }
 
-    /// The PNG of one image of one episode's snapshot, or `None` when there is none.
-    pub fn png(&self, episode_id: &str, camera: &str, kind: &str) -> Option<Vec<u8>> {
+    /// The PNG of one image of the snapshot of the episode whose [view id](Self::view_id)
+    /// (or episode id) is `view_id`, or `None` when there is none.
+    pub fn png(&self, view_id: &str, camera: &str, kind: &str) -> Option<Vec<u8>> {
         // Take a handle under the lock; encode outside it.
         let (kept, color) = {
             let map = lock(&self.episodes);
-            let cam = map.get(episode_id)?.cameras.get(camera)?;
+            // The episode id works too: whoever has it may act on the episode anyway.
+            let snap = match map.get(view_id) {
+                Some(snap) => snap,
+                None => map.iter().find(|(id, _)| self.view_id(id) == view_id)?.1,
+            };
+            let cam = snap.cameras.get(camera)?;
             match kind {
                 "frame" => (cam.frame.clone()?, image::ExtendedColorType::Rgb8),
                 "guided" => (cam.guided.clone()?, image::ExtendedColorType::Rgb8),
@@ -382,8 +410,13 @@ fn counters(app: &App, id: &str) -> Option<Value> {
 async fn handle(
     app: Arc<App>,
     view: Arc<LiveView>,
+    auth: BearerAuth,
     req: Request<hyper::body::Incoming>,
 ) -> Result<Response<Full<Bytes>>, Infallible> {
+    if let Err(e) = auth.check_http(req.headers().get(hyper::header::AUTHORIZATION)) {
+        app.metrics.request("live_view", e.code());
+        return Ok(crate::metrics::unauthorized("ata live view"));
+    }
     if req.method() != hyper::Method::GET {
         return Ok(response(
             StatusCode::METHOD_NOT_ALLOWED,
@@ -438,33 +471,36 @@ async fn handle(
 /// address.
 pub(crate) async fn start(
     app: &Arc<App>,
+    auth: BearerAuth,
     shutdown: watch::Receiver<bool>,
 ) -> anyhow::Result<Option<SocketAddr>> {
     let Some(addr) = app.config.view_addr()? else { return Ok(None) };
     let Some(view) = app.pipeline.live_view().cloned() else {
         anyhow::bail!("view_listen: the pipeline was built without a live view store");
     };
-    if !addr.ip().is_loopback() {
-        tracing::warn!(%addr, "the live view shows camera frames without authentication: keep it on loopback");
+    if !addr.ip().is_loopback() && !auth.is_on() {
+        tracing::warn!(%addr, "the live view shows camera frames without authentication: keep it on loopback or set auth_token_file");
     }
     let listener =
         TcpListener::bind(addr).await.with_context(|| format!("binding view_listen {addr}"))?;
     let bound = listener.local_addr()?;
-    tracing::info!(addr = %bound, "live view listening");
+    tracing::info!(addr = %bound, auth = auth.is_on(), "live view listening");
     let app = Arc::clone(app);
+    let limits = ListenLimits::HTTP;
+    let mut acceptor = Acceptor::new(listener, "live_view", limits);
     tokio::spawn(async move {
         let mut stop = shutdown;
         loop {
-            let accepted = tokio::select! {
-                a = listener.accept() => a,
+            let (stream, _) = tokio::select! {
+                a = acceptor.accept() => a,
                 _ = crate::run::shutting_down(&mut stop) => return,
             };
-            let Ok((stream, _)) = accepted else { continue };
-            let (app, view) = (Arc::clone(&app), Arc::clone(&view));
+            let (app, view, auth) = (Arc::clone(&app), Arc::clone(&view), auth.clone());
             tokio::spawn(async move {
-                let service =
-                    service_fn(move |req| handle(Arc::clone(&app), Arc::clone(&view), req));
-                let _ = hyper::server::conn::http1::Builder::new()
+                let service = service_fn(move |req| {
+                    handle(Arc::clone(&app), Arc::clone(&view), auth.clone(), req)
+                });
+                let _ = http1(limits.first_bytes_within)
                     .serve_connection(TokioIo::new(stream), service)
                     .await;
             });
@@ -539,27 +575,30 @@ mod tests {
         assert_eq!(cam["attention_step"].as_u64(), Some(0), "the latest mask stays");
         assert_eq!(cam["guided_step"].as_u64(), Some(0));
         assert!(cam["action_step"].is_null());
-        let png = view.png("ep", "front", "frame").unwrap();
+        let ep = view.view_id("ep");
+        assert_ne!(ep, "ep");
+        assert!(view.png("ep", "front", "frame").is_some(), "its controller may use the id");
+        let png = view.png(&ep, "front", "frame").unwrap();
         let decoded = image::load_from_memory(&png).unwrap().to_rgb8();
         assert_eq!(
             (decoded.width(), decoded.height(), decoded.get_pixel(0, 0).0),
             (4, 2, [30, 30, 30])
         );
-        let m = image::load_from_memory(&view.png("ep", "front", "attention").unwrap())
+        let m = image::load_from_memory(&view.png(&ep, "front", "attention").unwrap())
             .unwrap()
             .to_luma8();
         assert_eq!(m.as_raw(), &vec![0, 128, 255, 255, 0, 0, 64, 255]);
         assert_eq!(
-            image::load_from_memory(&view.png("ep", "front", "guided").unwrap())
+            image::load_from_memory(&view.png(&ep, "front", "guided").unwrap())
                 .unwrap()
                 .to_rgb8()
                 .get_pixel(0, 0)
                 .0,
             [20; 3]
         );
-        assert!(view.png("ep", "front", "action").is_none());
-        assert!(view.png("ep", "nope", "frame").is_none());
-        assert!(view.png("ep", "front", "other").is_none());
+        assert!(view.png(&ep, "front", "action").is_none());
+        assert!(view.png(&ep, "nope", "frame").is_none());
+        assert!(view.png(&ep, "front", "other").is_none());
         // Ended episodes are dropped; stateless calls are not kept.
         assert_eq!(view.json(|_| None)["episodes"].as_array().map(Vec::len), Some(0));
         view.record("", &report(0), vec![]);
@@ -598,8 +637,9 @@ mod tests {
         let shown = view.json(|_| Some(json!({})));
         let ids: Vec<&str> =
             shown["episodes"].as_array().unwrap().iter().filter_map(|e| e["id"].as_str()).collect();
-        assert!(ids.contains(&"ep0"), "active episodes are not displaced by newer ones");
-        assert!(!ids.contains(&format!("ep{MAX_EPISODES}").as_str()));
+        let ep0 = view.view_id("ep0");
+        assert!(ids.contains(&ep0.as_str()), "active episodes are not displaced by newer ones");
+        assert!(!ids.contains(&view.view_id(&format!("ep{MAX_EPISODES}")).as_str()));
         view.remove("ep0");
         assert_eq!(view.len(), MAX_EPISODES - 1);
         view.record("new", &report(0), vec![]);

@@ -1,7 +1,6 @@
 //! Prometheus metrics and the `/metrics` HTTP endpoint.
 
 use std::convert::Infallible;
-use std::net::SocketAddr;
 use std::sync::Arc;
 
 use bytes::Bytes;
@@ -16,6 +15,9 @@ use prometheus::{
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 
+use ata_backend_grpc::listen::{Acceptor, ListenLimits, http1};
+
+use crate::auth::BearerAuth;
 use crate::pipeline::StepReport;
 
 /// Histogram buckets, seconds: 25 µs … 10 s.
@@ -151,8 +153,15 @@ impl Metrics {
 
 async fn handle(
     metrics: Arc<Metrics>,
+    auth: BearerAuth,
     req: Request<hyper::body::Incoming>,
 ) -> Result<Response<Full<Bytes>>, Infallible> {
+    if req.uri().path() != "/healthz"
+        && let Err(e) = auth.check_http(req.headers().get(hyper::header::AUTHORIZATION))
+    {
+        metrics.request("/metrics", e.code());
+        return Ok(unauthorized("ata metrics"));
+    }
     let response = match (req.method(), req.uri().path()) {
         (&hyper::Method::GET, "/metrics") => Response::builder()
             .header("content-type", "text/plain; version=0.0.4")
@@ -170,28 +179,37 @@ async fn handle(
     Ok(response.unwrap_or_else(|_| Response::new(Full::new(Bytes::new()))))
 }
 
-/// Serves `GET /metrics` (and `GET /healthz`) on `listener` until `shutdown` turns true.
+/// 401 with a Basic challenge for `realm` (a browser then asks for the token).
+pub(crate) fn unauthorized(realm: &str) -> Response<Full<Bytes>> {
+    let mut r = Response::new(Full::new(Bytes::from_static(
+        b"unauthenticated: send `Authorization: Bearer <token>` (or Basic, token as password)\n",
+    )));
+    *r.status_mut() = StatusCode::UNAUTHORIZED;
+    if let Ok(v) = hyper::header::HeaderValue::from_str(&format!("Basic realm=\"{realm}\"")) {
+        r.headers_mut().insert(hyper::header::WWW_AUTHENTICATE, v);
+    }
+    r
+}
+
+/// Serves `GET /metrics` (and `GET /healthz`) on `listener` until `shutdown` turns true;
+/// with `auth` on, `/metrics` needs the bearer token (`/healthz` stays open for probes).
 pub async fn serve_metrics(
     listener: TcpListener,
     metrics: Arc<Metrics>,
+    auth: BearerAuth,
     mut shutdown: watch::Receiver<bool>,
 ) {
+    let limits = ListenLimits::HTTP;
+    let mut acceptor = Acceptor::new(listener, "metrics", limits);
     loop {
-        let accepted = tokio::select! {
-            a = listener.accept() => a,
+        let (stream, _peer) = tokio::select! {
+            a = acceptor.accept() => a,
             _ = crate::run::shutting_down(&mut shutdown) => return,
         };
-        let (stream, _peer): (_, SocketAddr) = match accepted {
-            Ok(a) => a,
-            Err(e) => {
-                tracing::warn!(error = %e, "metrics accept failed");
-                continue;
-            }
-        };
-        let metrics = Arc::clone(&metrics);
+        let (metrics, auth) = (Arc::clone(&metrics), auth.clone());
         tokio::spawn(async move {
-            let service = service_fn(move |req| handle(Arc::clone(&metrics), req));
-            if let Err(e) = hyper::server::conn::http1::Builder::new()
+            let service = service_fn(move |req| handle(Arc::clone(&metrics), auth.clone(), req));
+            if let Err(e) = http1(limits.first_bytes_within)
                 .serve_connection(TokioIo::new(stream), service)
                 .await
             {

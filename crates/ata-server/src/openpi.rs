@@ -2,6 +2,7 @@
 //! gRPC `Act`: one websocket connection is one episode (steps counted from 0 on it).
 
 use std::sync::Arc;
+use std::time::Duration;
 
 use ata_openpi::rmpv::Value;
 use ata_openpi::{Opened, Policy, Reply};
@@ -179,7 +180,15 @@ pub(crate) async fn start(
         .await
         .with_context(|| format!("binding openpi.listen {addr}"))?;
     let bound = listener.local_addr()?;
-    let options = ata_openpi::ServerOptions { max_message_bytes: config.max_message_bytes, token };
+    // One connection per episode; a websocket whose controller is quiet for the episode
+    // idle TTL is closed like its episode.
+    let listen = ata_openpi::ListenLimits {
+        max_connections: config.max_episodes as usize,
+        idle: Duration::from_secs(config.episode_idle_ttl_s.max(30)),
+        ..ata_openpi::ListenLimits::HTTP
+    };
+    let options =
+        ata_openpi::ServerOptions { max_message_bytes: config.max_message_bytes, token, listen };
     tracing::info!(
         addr = %bound, preset = %config.openpi.preset,
         cameras = ?mapper.cameras().iter().map(|c| (&c.key, &c.camera)).collect::<Vec<_>>(),

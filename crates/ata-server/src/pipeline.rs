@@ -8,7 +8,9 @@ use ata_backend_core::{
     CameraAttention, Observation, PredictRequest, RgbImage,
 };
 use ata_backend_grpc::DecodeLimits;
-use ata_backend_grpc::convert::{check_observation, observation_from_proto};
+use ata_backend_grpc::convert::{
+    check_observation, needs_decoding, observation_from_proto, precheck_observation,
+};
 use ata_guidance::{
     AttentionMasker, Mask, MaskOutcome, RgbFrame, StepPlan, action_mask, blend, gaussian_blur_9x9,
 };
@@ -205,6 +207,8 @@ pub struct Pipeline {
     limits: DecodeLimits,
     metrics: Arc<Metrics>,
     view: Option<Arc<LiveView>>,
+    /// Image decodes running at once (one per CPU).
+    decoders: Arc<tokio::sync::Semaphore>,
 }
 
 struct Guided {
@@ -218,7 +222,9 @@ struct Guided {
 impl Pipeline {
     /// A pipeline over `backend`.
     pub fn new(backend: Arc<dyn Backend>, limits: DecodeLimits, metrics: Arc<Metrics>) -> Self {
-        Self { backend, limits, metrics, view: None }
+        let cpus = std::thread::available_parallelism().map_or(1, usize::from);
+        let decoders = Arc::new(tokio::sync::Semaphore::new(cpus));
+        Self { backend, limits, metrics, view: None, decoders }
     }
 
     /// Keeps each episode's latest frames and masks in `view` (the live view).
@@ -237,15 +243,32 @@ impl Pipeline {
         &self.backend
     }
 
-    /// Decodes and validates an observation against the backend's cameras.
-    pub fn decode(
+    /// Decodes and validates an observation against the backend's cameras. Names, counts
+    /// and declared sizes are checked before any image is decoded; PNG and JPEG frames are
+    /// decoded on a blocking thread (at most one decode per CPU at once), never on the async
+    /// workers that serve other calls.
+    pub async fn decode(
         &self,
         info: &BackendInfo,
         observation: pb::Observation,
     ) -> Result<Observation, ServeError> {
-        let obs = observation_from_proto(observation, &self.limits)
-            .map_err(|e| ServeError::from_field(e, "observation"))?;
-        check_observation(&obs, info).map_err(|e| ServeError::from_field(e, "observation"))?;
+        let invalid = |e| ServeError::from_field(e, "observation");
+        precheck_observation(&observation, info, &self.limits).map_err(invalid)?;
+        let obs = if needs_decoding(&observation) {
+            let _permit = self
+                .decoders
+                .acquire()
+                .await
+                .map_err(|_| ServeError::Unavailable("the server is shutting down".into()))?;
+            let limits = self.limits;
+            tokio::task::spawn_blocking(move || observation_from_proto(observation, &limits))
+                .await
+                .map_err(|e| ServeError::Internal(format!("image decoding: {e}")))?
+        } else {
+            observation_from_proto(observation, &self.limits)
+        };
+        let obs = obs.map_err(invalid)?;
+        check_observation(&obs, info).map_err(invalid)?;
         Ok(obs)
     }
 
@@ -259,7 +282,7 @@ impl Pipeline {
     ) -> Result<StepOutput, ServeError> {
         let start = Instant::now();
         let mut timings = Timings::default();
-        let mut obs = self.decode(info, observation)?;
+        let mut obs = self.decode(info, observation).await?;
         timings.decode = start.elapsed();
         self.metrics.stage_decode.observe(timings.decode.as_secs_f64());
 

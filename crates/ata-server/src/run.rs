@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use ata_backend_core::{Backend, BackendError};
+use ata_backend_grpc::listen::{Acceptor, ListenLimits};
 use ata_backend_grpc::{
     DecodeLimits, GrpcBackend, GrpcBackendOptions, serve_backend, server_builder,
 };
@@ -270,10 +271,10 @@ async fn start_with_collectors(
     }
     tokio::spawn(Arc::clone(&app).background());
     if let Some(l) = metrics_listener {
-        tokio::spawn(serve_metrics(l, Arc::clone(&metrics), shutdown_rx.clone()));
+        tokio::spawn(serve_metrics(l, Arc::clone(&metrics), auth.clone(), shutdown_rx.clone()));
     }
     let openpi_addr = crate::openpi::start(&app, shutdown_rx.clone()).await?;
-    let view_addr = crate::live_view::start(&app, shutdown_rx.clone()).await?;
+    let view_addr = crate::live_view::start(&app, auth.clone(), shutdown_rx.clone()).await?;
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(ata_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -293,13 +294,16 @@ async fn start_with_collectors(
     // Health stays open (probes carry no token); everything else needs the token when set.
     let router = builder
         .add_service(health_service)
-        .add_service(InterceptedService::new(reflection_v1, auth.clone()))
-        .add_service(InterceptedService::new(reflection_v1alpha, auth.clone()))
-        .add_service(InterceptedService::new(service, auth));
+        .add_service(InterceptedService::new(reflection_v1, auth.counted(&metrics, "reflection")))
+        .add_service(InterceptedService::new(
+            reflection_v1alpha,
+            auth.counted(&metrics, "reflection"),
+        ))
+        .add_service(InterceptedService::new(service, auth.counted(&metrics, "AtaService")));
     let rx = shutdown_rx.clone();
     let task = tokio::spawn(async move {
         let serve = router.serve_with_incoming_shutdown(
-            ata_backend_grpc::incoming(listener),
+            Acceptor::new(listener, "grpc", ListenLimits::GRPC).into_stream(),
             until_true(rx.clone()),
         );
         tokio::pin!(serve);

@@ -86,7 +86,8 @@ impl AtaService for AtaServiceImpl {
     ) -> Result<Response<pb::ActResponse>, Status> {
         let deadline = call_deadline(request.metadata());
         let r = request.into_inner();
-        let span = tracing::info_span!("act", episode = %r.episode_id, step = ?r.step);
+        let episode = ata_backend_core::clip(&r.episode_id);
+        let span = tracing::info_span!("act", %episode, step = ?r.step);
         let start = Instant::now();
         let result = match self.admit() {
             Ok(_permit) => bounded(deadline, self.app.act(r, None)).instrument(span.clone()).await,
@@ -271,7 +272,7 @@ impl AtaServiceImpl {
                 }
                 Err(e) => {
                     self.app.metrics.request("Episode.act", e.code());
-                    Out::Error(pb::StepError { code: e.code() as i32, message: e.to_string() })
+                    Out::Error(pb::StepError { code: e.code() as i32, message: e.message() })
                 }
             };
             if tx.send(event(reply)).await.is_err() {

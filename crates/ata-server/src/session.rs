@@ -5,6 +5,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+use ata_backend_core::clip;
 use ata_proto::v1 as pb;
 
 use crate::error::ServeError;
@@ -186,14 +187,16 @@ impl SessionStore {
         let mut map = lock(&self.map);
         let Some(s) = map.get(id) else {
             return Err(ServeError::NotFound(format!(
-                "unknown episode {id:?} (never started, ended, or closed after {} s idle)",
+                "unknown episode {} (never started, ended, or closed after {} s idle)",
+                clip(id),
                 self.ttl.as_secs()
             )));
         };
         if Instant::now().saturating_duration_since(s.idle_since()) > self.ttl {
             map.remove(id);
             return Err(ServeError::NotFound(format!(
-                "episode {id:?} was closed after {} s idle",
+                "episode {} was closed after {} s idle",
+                clip(id),
                 self.ttl.as_secs()
             )));
         }
@@ -204,7 +207,7 @@ impl SessionStore {
     pub fn end(&self, id: &str) -> Result<Arc<Session>, ServeError> {
         lock(&self.map)
             .remove(id)
-            .ok_or_else(|| ServeError::NotFound(format!("unknown episode {id:?}")))
+            .ok_or_else(|| ServeError::NotFound(format!("unknown episode {}", clip(id))))
     }
 
     /// Closes every episode idle longer than the TTL at `now`; returns how many.
