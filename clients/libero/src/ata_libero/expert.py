@@ -29,7 +29,7 @@ import numpy.typing as npt
 
 from .env import LiberoTask, expand_suites, load_task, make_env, parse_range, reset_to
 
-__all__ = ["ScriptedExpert", "main", "object_points", "run_expert_episode"]
+__all__ = ["ScriptedExpert", "main", "object_points", "run_expert_episode", "targets"]
 
 FloatArray = npt.NDArray[np.float64]
 _MESH, _BOX, _CYL, _SPHERE, _CAPSULE, _ELLIPSOID = 7, 6, 5, 2, 3, 4  # mujoco.mjtGeom
@@ -76,6 +76,24 @@ def object_points(env: Any, name: str) -> FloatArray:
     return np.concatenate(pts)
 
 
+def targets(env: Any) -> tuple[str, str]:
+    """(object to pick, object to place it on/in): ``env.obj_of_interest``, or for LIBERO-PRO suites
+    (which leave it empty) the BDDL goal ``(on|in TARGET PLACE[_contain_region])``."""
+    ooi = list(getattr(env, "obj_of_interest", []) or [])
+    if len(ooi) >= 2:
+        return str(ooi[0]), str(ooi[1])
+    objects = {**getattr(env.env, "fixtures_dict", {}), **env.env.objects_dict}
+    for pred in env.env.parsed_problem.get("goal_state", []):
+        if len(pred) == 3 and str(pred[0]).lower() in ("on", "in"):
+            place = str(pred[2])
+            for suffix in ("_contain_region", "_top_region", "_region"):
+                if place.endswith(suffix) and place[: -len(suffix)] in objects:
+                    place = place[: -len(suffix)]
+            if str(pred[1]) in objects and place in objects:
+                return str(pred[1]), place
+    raise ValueError(f"no pick-and-place goal in {env.env.parsed_problem.get('goal_state')}")
+
+
 def _quat_to_mat(q: npt.ArrayLike) -> FloatArray:
     x, y, z, w = np.asarray(q, dtype=np.float64)
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -104,7 +122,7 @@ class ScriptedExpert:
     def __init__(self, env: Any, obs: dict[str, Any], suite: str) -> None:
         self.env, self.suite = env, suite
         self.r0 = _quat_to_mat(obs["robot0_eef_quat"])
-        target, place = env.obj_of_interest[0], env.obj_of_interest[1]
+        target, place = targets(env)
         tp, pp = object_points(env, target), object_points(env, place)
         self.t_centre = (tp[:, :2].min(0) + tp[:, :2].max(0)) / 2
         self.t_top, self.t_bottom = float(tp[:, 2].max()), float(tp[:, 2].min())
@@ -245,11 +263,17 @@ def main(argv: list[str] | None = None) -> int:
     from ata_sim.report import wilson
 
     rows: list[dict[str, Any]] = []
+    skipped: list[str] = []
     t_all = time.monotonic()
     for suite in expand_suites(args.suites):
         for tid in parse_range(args.tasks):
             task = load_task(suite, tid)
-            env = make_env(task, render=False)
+            try:
+                env = make_env(task, render=False)
+            except (OSError, ValueError) as err:  # e.g. a LIBERO-PRO asset the package lacks
+                print(f"{suite} task {tid}: not runnable: {type(err).__name__}: {err}", file=sys.stderr)
+                skipped.append(f"{suite} task {tid}: {type(err).__name__}: {err}")
+                continue
             for init in parse_range(args.inits):
                 r = run_expert_episode(env, task, init)
                 r.pop("frames")
@@ -272,6 +296,8 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| **{suite}** | all | | **{k}/{len(tot)} ({100 * k / len(tot):.0f} %)** | "
                      f"[{100 * lo:.0f}, {100 * hi:.0f}] | |")
     table = "\n".join(lines) + f"\n\nInits {args.inits}; wall time {time.monotonic() - t_all:.0f} s.\n"
+    if skipped:
+        table += "\nNot runnable:\n" + "".join(f"- {k}\n" for k in skipped)
     print(table)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
