@@ -329,14 +329,22 @@ impl ConeFrame<'_> {
                     blend(dd, ss, &self.dxs[lo..hi], dy);
                 }
             };
+            // Spans are widened to whole blocks where the row has room: pixels outside a span
+            // get weight 0 from the kernel as well, so the widened parts still come out `bg`
+            // and the partial block, which costs a whole one plus copies, mostly goes.
+            let whole = |len: usize| (len.div_ceil(PIXELS_PER_BLOCK) * PIXELS_PER_BLOCK).min(w);
             if self.inner_is_cone {
-                cone(a, b);
-                d[..3 * a].copy_from_slice(&self.bg_row[..3 * a]);
-                d[3 * b..].copy_from_slice(&self.bg_row[3 * b..]);
+                let lo = a.min(w - whole(b.saturating_sub(a)));
+                let hi = (lo + whole(b.saturating_sub(a))).max(b).min(w);
+                cone(lo, hi);
+                d[..3 * lo].copy_from_slice(&self.bg_row[..3 * lo]);
+                d[3 * hi..].copy_from_slice(&self.bg_row[3 * hi..]);
             } else {
-                cone(0, a);
-                cone(b, w);
-                d[3 * a..3 * b].copy_from_slice(&self.bg_row[3 * a..3 * b]);
+                let left = whole(a);
+                let right = (w - whole(w - b)).max(left);
+                cone(0, left);
+                cone(right, w);
+                d[3 * left..3 * right].copy_from_slice(&self.bg_row[3 * left..3 * right]);
             }
         }
     }
