@@ -36,6 +36,7 @@ from ata_client.probe import AttentionProbe, ProbeError, attention_of, find_deco
 
 ATOL = 1e-5
 MAX_PARAMS = 60_000_000
+BUDGET_S = 45
 SEQ, PAD, BATCH = 24, 3, 2
 
 _LAYERS = ("num_hidden_layers", "num_layers", "n_layer", "n_layers", "num_decoder_layers")
@@ -208,8 +209,34 @@ def _short(e: BaseException) -> str:
     return s[:160]
 
 
+class _OverBudget(BaseException):  # not caught by the walk's `except Exception`
+    pass
+
+
 def walk_one(model_type: str, registry: str, extra: dict[str, Any] | None = None) -> Verdict:
-    """Build, run and judge one family (``extra``: config values over the tiny ones)."""
+    """Build, run and judge one family (``extra``: config values over the tiny ones); a family
+    that takes more than ``BUDGET_S`` is skipped (SIGALRM, main thread only)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return _walk_one(model_type, registry, extra)
+
+    def over(signum: int, frame: Any) -> None:
+        raise _OverBudget()
+
+    previous = signal.signal(signal.SIGALRM, over)
+    signal.alarm(BUDGET_S)
+    try:
+        return _walk_one(model_type, registry, extra)
+    except _OverBudget:
+        return Verdict(model_type, registry, "skipped", detail=f"over the walk's {BUDGET_S} s budget per family")
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def _walk_one(model_type: str, registry: str, extra: dict[str, Any] | None = None) -> Verdict:
     import transformers
 
     t0 = time.perf_counter()

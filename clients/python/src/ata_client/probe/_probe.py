@@ -45,6 +45,7 @@ class _RunState:
     pending: dict[int, _Pending] = field(default_factory=dict)
     results: dict[int, list[ProbeResult]] = field(default_factory=dict)
     error: ProbeError | None = None
+    rerun: bool = False
 
 
 def _hidden_of(bound: Mapping[str, Any], args: tuple[Any, ...]) -> torch.Tensor | None:
@@ -345,6 +346,8 @@ class AttentionProbe:
             state.layers_entered += 1
 
         def on_attn(module: nn.Module, args: tuple[Any, ...], kwargs: dict[str, Any]) -> None:
+            if state.rerun:
+                return
             i = index[id(module)]
             if i in state.done:
                 return
@@ -388,13 +391,19 @@ class AttentionProbe:
             if state.stop and i == state.last:
                 raise _EarlyExit()
 
-        def on_attn_done(module: nn.Module, args: Any, output: Any) -> None:
+        def on_attn_done(module: nn.Module, args: Any, kwargs: dict[str, Any], output: Any) -> None:
+            if state.rerun:
+                return
             i = index[id(module)]
             p = state.pending.pop(i, None)
-            if p is not None:  # the module never called an attention function: recompute
+            if p is not None:  # the module never called an attention function
                 try:
-                    row = recompute_row(module, i, p.bound, p.q_pos, p.keep, self.decoder)
-                    self._record(state, i, row, p, "recomputed")
+                    row = self._own_weights(state, module, args, kwargs, p)
+                    if row is not None:
+                        self._record(state, i, row, p, "module-weights")
+                    else:
+                        row = recompute_row(module, i, p.bound, p.q_pos, p.keep, self.decoder)
+                        self._record(state, i, row, p, "recomputed")
                 except ProbeError as e:
                     fail(ProbeError(f"{self.family}: layer {i}: {e}"))
                 except Exception as e:
@@ -409,7 +418,7 @@ class AttentionProbe:
             handles.append(layer.register_forward_pre_hook(on_layer))
         for i in wanted:
             handles.append(self.attns[i].register_forward_pre_hook(on_attn, with_kwargs=True))
-            handles.append(self.attns[i].register_forward_hook(on_attn_done))
+            handles.append(self.attns[i].register_forward_hook(on_attn_done, with_kwargs=True))
         try:
             # the function may be called by the attention module or by a module inside it (BERT's `self`)
             routes = {m: on_function for i in wanted for m in self.attns[i].modules()}
@@ -418,6 +427,38 @@ class AttentionProbe:
         finally:
             for h in handles:
                 h.remove()
+
+    def _own_weights(
+        self, state: _RunState, module: nn.Module, args: Any, kwargs: dict[str, Any], p: _Pending
+    ) -> torch.Tensor | None:
+        """For a module that calls no attention function: its own weights, from running it once more
+        with ``output_attentions=True`` (old-style attention classes compute them eagerly then).
+        None when it cannot (a cache would be written twice, or no weights come back)."""
+        for key in ("cache", "past_key_values", "past_key_value", "layer_past"):
+            if p.bound.get(key) is not None:
+                return None
+        try:
+            params = inspect.signature(module.forward).parameters
+        except (TypeError, ValueError):
+            return None
+        if "output_attentions" not in params:
+            return None
+        kw = dict(kwargs)
+        kw["output_attentions"] = True
+        state.rerun = True
+        try:
+            with torch.no_grad():
+                out = module(*args, **kw)
+        except Exception:
+            return None
+        finally:
+            state.rerun = False
+        outs = out if isinstance(out, (tuple, list)) else (out,)
+        w = next((o for o in outs[1:] if isinstance(o, torch.Tensor) and o.dim() == 4 and o.shape[-2] == p.seq), None)
+        if w is None:
+            return None
+        b = torch.arange(w.shape[0], device=w.device)
+        return w[b, :, p.q_pos.to(w.device)].to(torch.float64 if w.dtype == torch.float64 else torch.float32)
 
     def _is_prefill(self, bound: Mapping[str, Any], i: int) -> bool:
         for key in ("cache", "past_key_values", "past_key_value", "layer_past"):

@@ -82,7 +82,9 @@ class ProbeResult:
     #: the model's output when ``early_exit=False``.
     output: Any = field(default=None, repr=False)
     #: ``"intercepted"``: from the query/key the model itself handed to its attention function;
-    #: ``"recomputed"``: recomputed from the layer's parameters (the module bypasses the function).
+    #: ``"module-weights"``: the module calls no such function; its own weights, from running it once
+    #: more with ``output_attentions=True``; ``"recomputed"``: recomputed from the layer's parameters
+    #: (no weights to be had: a cache in use, or none returned).
     method: str = "intercepted"
 
     @property
