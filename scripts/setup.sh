@@ -66,7 +66,7 @@ fi
 #   .venv-lerobot     CPython 3.11 (this machine's) + lerobot 0.4.4, the newest for 3.11
 #                     (torch < 2.11, transformers 4.57): SmolVLA, and the probe on transformers 4.x;
 #   .venv-lerobot312  CPython 3.12 (pyenv's 3.12.1) + lerobot 0.6.1 (torch < 2.12, transformers
-#                     5.5): SmolVLA, pi0, pi0.5 -- 0.4.4's pi policies need LeRobot's transformers
+#                     5.5): SmolVLA, pi0, pi0.5, pi0-FAST -- 0.4.4's pi policies need LeRobot's transformers
 #                     fork, which is not on PyPI.
 # ata-client goes in --no-deps, then its own pins: lerobot's wandb pins protobuf < 7 (pip warns;
 # wandb is never imported), ata-client's stubs need protobuf 7.
@@ -83,7 +83,7 @@ if [ "${ATA_LEROBOT:-0}" = 1 ]; then
   lerobot_env .venv-lerobot python3 'lerobot[smolvla]==0.4.4'
   py312="$(command -v python3.12 || ls "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.12*/bin/python3.12 2>/dev/null | head -1 || true)"
   if [ -n "$py312" ]; then
-    lerobot_env .venv-lerobot312 "$py312" 'lerobot[smolvla]==0.6.1'
+    lerobot_env .venv-lerobot312 "$py312" 'lerobot[smolvla,pi]==0.6.1'
   else
     echo "warning: no Python 3.12; .venv-lerobot312 (LeRobot pi0 / pi0.5) not made" >&2
   fi

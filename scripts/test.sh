@@ -27,6 +27,6 @@ if [ -x .venv-lerobot/bin/python ]; then
     clients/python/tests/test_probe.py clients/python/tests/test_probe_families.py clients/python/tests/test_adapter_openvla.py
 fi
 if [ -x .venv-lerobot312/bin/python ]; then
-  echo "== pytest (LeRobot 0.6.1: SmolVLA, pi0, pi0.5; in .venv-lerobot312)"
+  echo "== pytest (LeRobot 0.6.1: SmolVLA, pi0, pi0.5, pi0-FAST; in .venv-lerobot312)"
   .venv-lerobot312/bin/python -m pytest -q -p no:cacheprovider clients/python/tests/test_adapter_lerobot.py
 fi

@@ -53,6 +53,7 @@ def builders() -> dict[str, Callable[[Path], VlaAdapter]]:
 
             out["LeRobot pi0"] = lambda d: LeRobotAdapter(*tiny_pi_policy("pi0"))
             out["LeRobot pi0.5"] = lambda d: LeRobotAdapter(*tiny_pi_policy("pi05"))
+            out["LeRobot pi0-FAST"] = lambda d: LeRobotAdapter(*tiny_pi_policy("pi0_fast"))
     return out
 
 

@@ -2,8 +2,9 @@
 
 - SmolVLA (lerobot 0.4.4 in ``.venv-lerobot``, and >= 0.5): a tiny SmolVLM config and a byte-level
   tokenizer written to a local directory, ``load_vlm_weights=False``, saved and loaded back;
-- pi0 / pi0.5 (lerobot >= 0.5 in ``.venv-lerobot312``; 0.4.4's need LeRobot's transformers fork):
-  built in code with tiny Gemma configs chosen here and byte token ids.
+- pi0 / pi0.5 / pi0-FAST (lerobot >= 0.5 in ``.venv-lerobot312``; 0.4.4's need LeRobot's
+  transformers fork): built in code with tiny Gemma configs chosen here and byte token ids
+  (pi0-FAST: its text and FAST action tokenizers built in code).
 
 Nothing is downloaded.
 """
@@ -35,7 +36,7 @@ from ata_client.torch_backend import TorchBackend  # noqa: E402
 torch.set_num_threads(1)
 INSTRUCTION = "stack the red block"
 PI_FAMILY = importlib.util.find_spec("lerobot.policies.common") is not None  # lerobot >= 0.5
-KINDS = ["smolvla", "pi0", "pi05"]
+KINDS = ["smolvla", "pi0", "pi05", "pi0_fast"]
 
 
 def sizes(kind: str) -> dict[str, tuple[int, int]]:
@@ -96,7 +97,7 @@ def test_attention_is_the_models_and_exits_early(kind: str, reference: TorchBack
     enc = ad.encode(obs(kind, 3))
     res = ad.make_probe(1).run(enc.inputs, enc.spans)
     assert [int(o) for o in res.span_offsets[0]] == [0, 16]  # images first
-    # the query: SmolVLA's state token (the prefix's last); pi0's last valid language token
+    # the query: SmolVLA's state token (the prefix's last); pi0's last valid language token; pi0-FAST's BOS
     assert int(res.query_positions[0]) == res.row.shape[-1] - 1
 
 

@@ -23,9 +23,14 @@ is the state token, the prefix's last.  The vision tower runs in full before lay
 self-check compares the probe's row, applied to the values, with the attention output the model
 itself computes at the query (its attention function returns no weights).
 
-pi0 / pi0.5 / pi0-FAST: in lerobot 0.4.4 (the newest for Python 3.11) they refuse to build on
-PyPI's transformers (they check for LeRobot's patched transformers fork, which only GitHub has);
-see docs/adapters.md.
+pi0 / pi0.5 / pi0-FAST (lerobot >= 0.5; in 0.4.4, the newest for Python 3.11, they refuse to build
+on PyPI's transformers: they check for LeRobot's patched transformers fork, which only GitHub has):
+the attention is read in ``paligemma_with_expert.paligemma.model.language_model.layers[L]``
+(transformers' Gemma attention, so the ordinary probe) during the prefix pass, run alone by
+:class:`PiPrefix` (pi0, pi0.5: ``[images] [language]``, bidirectional, query = the last valid
+language token) or :class:`PiFastPrefix` (pi0-FAST: ``[images] [language] [BOS]``, query = BOS).
+256 tokens (16x16) per camera at ``256 * k`` at 224 px.  :func:`tiny_pi_policy` builds tiny ones
+in code.  docs/adapters.md has the details and the costs.
 """
 
 from __future__ import annotations
@@ -50,7 +55,15 @@ from ._common import AdapterConfig, byte_tokens, cameras_from, frame, grid_of, s
 
 KIND = "lerobot"
 
-__all__ = ["LeRobotAdapter", "PiPrefix", "SmolVLAPrefix", "SmolVLAProbe", "save_tiny_smolvla", "tiny_pi_policy"]
+__all__ = [
+    "LeRobotAdapter",
+    "PiFastPrefix",
+    "PiPrefix",
+    "SmolVLAPrefix",
+    "SmolVLAProbe",
+    "save_tiny_smolvla",
+    "tiny_pi_policy",
+]
 
 
 class SmolVLAPrefix(nn.Module):
@@ -117,6 +130,41 @@ class PiPrefix(nn.Module):
             past_key_values=None,
             inputs_embeds=[embs, None],
             use_cache=False,
+        )
+
+
+class PiFastPrefix(nn.Module):
+    """The prefill of pi0-FAST's ``sample_actions_fast_kv_cache`` (lerobot >= 0.5), as a module the
+    probe calls: ``[images] [language] [BOS]`` (the BOS appended as there), bidirectional over the
+    images and language, through the PaliGemma language model alone."""
+
+    def __init__(self, flow: Any) -> None:
+        super().__init__()
+        self.flow = flow
+
+    def forward(
+        self,
+        images: list[torch.Tensor],
+        img_masks: list[torch.Tensor],
+        lang_tokens: torch.Tensor,
+        lang_masks: torch.Tensor,
+        use_cache: bool = False,
+    ) -> Any:
+        from lerobot.policies.common.vla_utils import prepare_attention_masks_4d
+
+        f = self.flow
+        b = lang_tokens.shape[0]
+        bos = torch.full((b, 1), f._paligemma_tokenizer.bos_token_id, dtype=torch.long, device=lang_tokens.device)
+        tokens = torch.cat([lang_tokens, bos], dim=1)
+        masks = torch.cat([lang_masks, torch.ones((b, 1), dtype=torch.bool, device=lang_masks.device)], dim=1)
+        embs, pad_masks, att_masks, _, _ = f.embed_prefix_fast(images, img_masks, tokens, masks)
+        return f.paligemma_with_expert.forward(
+            attention_mask=prepare_attention_masks_4d(att_masks, dtype=embs.dtype),
+            position_ids=torch.cumsum(pad_masks, dim=1) - 1,
+            past_key_values=None,
+            inputs_embeds=[embs, None],
+            use_cache=False,
+            adarms_cond=[None, None],
         )
 
 
@@ -285,13 +333,13 @@ class LeRobotAdapter(VlaAdapter):
             embed = self.flow.vlm_with_expert.embed_image
             self.special = 1 if self.flow.add_image_special_tokens else 0
             self.layers = self.flow.vlm_with_expert.get_vlm_model().text_model.layers
-        elif self.kind in ("pi0", "pi05"):
-            self.prefix = PiPrefix(self.flow)
+        elif self.kind in ("pi0", "pi05", "pi0_fast"):
+            self.prefix = PiFastPrefix(self.flow) if self.kind == "pi0_fast" else PiPrefix(self.flow)
             size = tuple(policy.config.image_resolution)
             embed = self.flow.paligemma_with_expert.embed_image
             self.layers = self.flow.paligemma_with_expert.paligemma.model.language_model.layers
         else:
-            raise ValueError(f"lerobot policy {self.kind!r}: this adapter serves smolvla, pi0 and pi05")
+            raise ValueError(f"lerobot policy {self.kind!r}: this adapter serves smolvla, pi0, pi05 and pi0_fast")
         with torch.no_grad():
             self.tokens_per_image = int(embed(torch.zeros(1, 3, *size, device=self.device)).shape[1])
         self.grid = grid_of(self.tokens_per_image)
@@ -482,6 +530,37 @@ def save_tiny_smolvla(
     return path
 
 
+class _FastActionTokenizer:
+    """The part of the FAST action tokenizer pi0-FAST's decoding uses: ``bpe_tokenizer`` (one token
+    per character ``chr(coefficient - min_token)``), ``min_token`` and ``scale`` (DCT quantisation)."""
+
+    def __init__(self, bpe_tokenizer: Any, min_token: int, scale: float) -> None:
+        self.bpe_tokenizer = bpe_tokenizer
+        self.min_token = min_token
+        self.scale = scale
+
+
+def _tiny_fast_tokenizers(vocab_size: int) -> tuple[Any, Any]:
+    """A PaliGemma-sized word-level text tokenizer (``<bos>``, ``Action``, ``:``, ``|``, bytes, then
+    filler to ``vocab_size`` ids) and a 64-symbol FAST action tokenizer, built in code."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    vocab = {t: i for i, t in enumerate(["<pad>", "<eos>", "<bos>", "<unk>", "Action", ":", "|", " "])}
+    for b in range(256):
+        vocab[f"<0x{b:02X}>"] = len(vocab)
+    for i in range(len(vocab), vocab_size):
+        vocab[f"<t{i}>"] = i
+    words = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
+    words.pre_tokenizer = pre_tokenizers.Split(pattern=" ", behavior="removed")
+    text = PreTrainedTokenizerFast(
+        tokenizer_object=words, pad_token="<pad>", bos_token="<bos>", eos_token="<eos>", unk_token="<unk>"
+    )
+    chars = Tokenizer(models.BPE(vocab={chr(i): i for i in range(64)}, merges=[]))
+    chars.decoder = decoders.Fuse()
+    return text, _FastActionTokenizer(PreTrainedTokenizerFast(tokenizer_object=chars), min_token=-32, scale=10.0)
+
+
 def tiny_pi_policy(
     kind: str = "pi0",
     *,
@@ -490,11 +569,13 @@ def tiny_pi_policy(
     action_horizon: int = 4,
     seed: int = 0,
 ) -> tuple[Any, AdapterConfig]:
-    """A tiny random pi0 / pi0.5 (lerobot >= 0.5) built in code: its Gemma configs chosen here
-    (PaliGemma 2 layers, hidden 64, MQA, head_dim 16; expert hidden 32) -- lerobot names only
+    """A tiny random pi0 / pi0.5 / pi0-FAST (lerobot >= 0.5) built in code: its Gemma configs chosen
+    here (PaliGemma 2 layers, hidden 64, MQA, head_dim 16; expert hidden 32) -- lerobot names only
     ``gemma_2b`` / ``gemma_300m`` -- and a 1-layer SigLIP at 56x56 (14-px patches: 16 = 4x4 tokens
-    per camera).  Token ids are bytes; nothing is downloaded.  Returns (policy, adapter config)."""
+    per camera); pi0-FAST's text and FAST action tokenizers built in code, its LM head leaning to
+    the action-token ids.  Token ids are bytes; nothing is downloaded.  Returns (policy, config)."""
     import importlib
+    from types import SimpleNamespace
 
     from lerobot.configs.types import FeatureType, PolicyFeature
 
@@ -504,39 +585,60 @@ def tiny_pi_policy(
         "gemma_2b": mp.GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=16),
         "gemma_300m": mp.GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=4, num_kv_heads=1, head_dim=16),
     }
-    original_config, original_vlm = mp.get_gemma_config, mp.PaliGemmaForConditionalGenerationWithPiGemma
+    size = cameras[0][1]
+    saved = {k: getattr(mp, k) for k in ("get_gemma_config", "PaliGemmaForConditionalGenerationWithPiGemma")}
+    original_vlm = saved["PaliGemmaForConditionalGenerationWithPiGemma"]
 
     def small_vlm(config: Any) -> Any:
         vc = config.vision_config
         vc.hidden_size, vc.intermediate_size, vc.num_hidden_layers, vc.num_attention_heads = 32, 64, 1, 2
+        vc.image_size = size
         vc.projection_dim = config.projection_dim = config.text_config.hidden_size
         return original_vlm(config)
 
-    size = cameras[0][1]
     feats = {f"observation.images.{n}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, h, w)) for n, w, h in cameras}
     feats["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(6,))
-    config_cls = cfg_mod.PI0Config if kind == "pi0" else cfg_mod.PI05Config
-    cfg = config_cls(
+    common: dict[str, Any] = dict(
         image_resolution=(size, size), input_features=feats,
         output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))},
         chunk_size=max(4, action_horizon), n_action_steps=max(4, action_horizon), max_state_dim=8,
-        max_action_dim=max(8, action_dim), num_inference_steps=2, device="cpu", dtype="float32",
+        max_action_dim=max(8, action_dim), device="cpu", dtype="float32",
     )  # fmt: skip
+    if kind == "pi0_fast":
+        text, fast = _tiny_fast_tokenizers(257152)
+        saved.update({"AutoProcessor": mp.AutoProcessor, "AutoTokenizer": mp.AutoTokenizer})
+        mp.AutoProcessor = SimpleNamespace(from_pretrained=lambda *a, **k: fast)
+        mp.AutoTokenizer = SimpleNamespace(from_pretrained=lambda *a, **k: text)
+        cfg = cfg_mod.PI0FastConfig(
+            **common, max_action_tokens=12, max_decoding_steps=12, validate_action_token_prefix=False
+        )
+        policy_cls = mp.PI0FastPolicy
+    else:
+        cfg = (cfg_mod.PI0Config if kind == "pi0" else cfg_mod.PI05Config)(**common, num_inference_steps=2)
+        policy_cls = mp.PI0Policy if kind == "pi0" else mp.PI05Policy
     mp.get_gemma_config = lambda variant: tiny[variant]
     mp.PaliGemmaForConditionalGenerationWithPiGemma = small_vlm
     try:
         torch.manual_seed(seed)
-        policy = (mp.PI0Policy if kind == "pi0" else mp.PI05Policy)(cfg).eval()
+        policy = policy_cls(cfg).eval()
     finally:
-        mp.get_gemma_config, mp.PaliGemmaForConditionalGenerationWithPiGemma = original_config, original_vlm
+        for k, v in saved.items():
+            setattr(mp, k, v)
+    pg = policy.model.paligemma_with_expert.paligemma
     with torch.no_grad():  # attention of a visible size
         g = torch.Generator().manual_seed(seed + 1)
-        for layer in policy.model.paligemma_with_expert.paligemma.model.language_model.layers:
+        for layer in pg.model.language_model.layers:
             for proj in (layer.self_attn.q_proj, layer.self_attn.k_proj):
                 proj.weight.copy_(torch.randn(proj.weight.shape, generator=g) * 0.3)
+        if kind == "pi0_fast":  # greedy tokens among the FAST action ids, as a trained pi0-FAST's
+            top = 257152 - 1 - int(cfg.fast_skip_tokens)
+            w = pg.lm_head.weight
+            keep = w[top - 63 : top + 1].clone() * 20.0
+            w.zero_()
+            w[top - 63 : top + 1] = keep
     config = AdapterConfig(
         kind=KIND, cameras=cameras_from(cameras), action_dim=action_dim, action_horizon=action_horizon,
         state_dim=6, seed=seed, name=f"tiny-{kind}",
-        extra={"policy": kind, "byte_tokens": True, "text_token_offset": 3, "max_instruction_bytes": 80},
+        extra={"policy": kind, "byte_tokens": True, "text_token_offset": 8, "max_instruction_bytes": 80},
     )  # fmt: skip
     return policy, config
