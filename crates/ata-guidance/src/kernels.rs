@@ -226,6 +226,38 @@ fn blend_hrs(o: u8, w: i16, bg: i16) -> u8 {
     (bg + mulhrs(i16::from(o) - bg, w)) as u8
 }
 
+/// Runs `block` over the pixels of `dxs` (`dst` and `src` three channels each; all trimmed to
+/// the shortest) one [`PIXELS_PER_BLOCK`] block at a time: `block` gets 96 channels and 32
+/// offsets, the last, partial block through zero-padded copies.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+#[inline(always)]
+pub(crate) fn pixel_blocks(
+    dst: &mut [u8],
+    src: &[u8],
+    dxs: &[f32],
+    mut block: impl FnMut(&mut [u8], &[u8], &[f32]),
+) {
+    let n = dxs.len().min(src.len() / 3).min(dst.len() / 3);
+    let whole = n / PIXELS_PER_BLOCK * PIXELS_PER_BLOCK;
+    let (src, dst, dxs) = (&src[..3 * n], &mut dst[..3 * n], &dxs[..n]);
+    for ((d, s), dx) in dst[..3 * whole]
+        .chunks_exact_mut(3 * PIXELS_PER_BLOCK)
+        .zip(src[..3 * whole].chunks_exact(3 * PIXELS_PER_BLOCK))
+        .zip(dxs[..whole].chunks_exact(PIXELS_PER_BLOCK))
+    {
+        block(d, s, dx);
+    }
+    let rest = n - whole;
+    if rest > 0 {
+        let (mut d, mut s) = ([0u8; 3 * PIXELS_PER_BLOCK], [0u8; 3 * PIXELS_PER_BLOCK]);
+        let mut dx = [0f32; PIXELS_PER_BLOCK];
+        s[..3 * rest].copy_from_slice(&src[3 * whole..]);
+        dx[..rest].copy_from_slice(&dxs[whole..]);
+        block(&mut d, &s, &dx);
+        dst[3 * whole..].copy_from_slice(&d[..3 * rest]);
+    }
+}
+
 /// The cone's per-pixel weight in Q15 as an affine map of `ψ`: `w = clamp(ψ · scale + offset,
 /// 0, one)` rounded, with `scale = 2¹⁵ / (1 − cos(α/2))`, `offset = −cos(α/2) · scale`; `(du,
 /// dv)` is the unit direction. The base pixel itself (`M = 1`) is left to the caller:

@@ -20,7 +20,7 @@ use std::arch::x86_64::{
     _mm256_unpacklo_epi8,
 };
 
-use crate::kernels::{ConeWeights, PIXELS_PER_BLOCK};
+use crate::kernels::ConeWeights;
 
 #[inline]
 #[target_feature(enable = "avx2,fma")]
@@ -206,7 +206,6 @@ fn cone_blend_impl<const NARROW: bool>(
     p: &ConeWeights,
     bg: &[[i16; 32]; 3],
 ) {
-    let n = dxs.len().min(src.len() / 3).min(dst.len() / 3);
     let c = ConeConsts {
         du: _mm256_set1_ps(p.du * p.scale),
         offset: _mm256_set1_ps(p.offset),
@@ -242,23 +241,7 @@ fn cone_blend_impl<const NARROW: bool>(
             d[32 * g..32 * g + 32].copy_from_slice(bytemuck::bytes_of(&out));
         }
     };
-    let whole = n / PIXELS_PER_BLOCK * PIXELS_PER_BLOCK;
-    let (src, dst, dxs) = (&src[..3 * n], &mut dst[..3 * n], &dxs[..n]);
-    for ((d, s), dx) in dst[..3 * whole]
-        .chunks_exact_mut(3 * PIXELS_PER_BLOCK)
-        .zip(src[..3 * whole].chunks_exact(3 * PIXELS_PER_BLOCK))
-        .zip(dxs[..whole].chunks_exact(PIXELS_PER_BLOCK))
-    {
-        block(d, s, dx);
-    }
-    let rest = n - whole;
-    if rest > 0 {
-        let (mut d, mut s, mut dx) = ([0u8; 96], [0u8; 96], [0f32; 32]);
-        s[..3 * rest].copy_from_slice(&src[3 * whole..]);
-        dx[..rest].copy_from_slice(&dxs[whole..]);
-        block(&mut d, &s, &dx);
-        dst[3 * whole..].copy_from_slice(&d[..3 * rest]);
-    }
+    crate::kernels::pixel_blocks(dst, src, dxs, block);
 }
 
 /// `vpackuswb` of a register with itself leaves its bytes in lanes 0 and 1 (64-bit elements 0
