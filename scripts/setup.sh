@@ -89,6 +89,13 @@ if [ "${ATA_LEROBOT:-0}" = 1 ]; then
   fi
 fi
 # <<< LeRobot environments
+# The guidance kernels on emulated CPUs (scripts/test-kernels-emulated.sh): Debian's qemu-user.
+if ! command -v qemu-x86_64 >/dev/null; then
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq qemu-user >/dev/null
+  fi
+  command -v qemu-x86_64 >/dev/null || echo "warning: qemu-user not installed; scripts/test-kernels-emulated.sh skips the emulated CPUs" >&2
+fi
 # Live view browser test (tests/live_view/test_browser.py): headless Chromium from Debian.
 if ! command -v chromium >/dev/null; then
   if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then

@@ -10,6 +10,7 @@ echo "== cargo build"
 cargo build --workspace --all-targets --locked
 echo "== cargo test"
 cargo test --workspace --locked
+scripts/test-kernels-emulated.sh
 echo "== fuzz smoke (10 s per target; the long run is scripts/fuzz.sh --long)"
 scripts/fuzz.sh --smoke
 

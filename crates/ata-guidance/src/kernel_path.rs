@@ -126,4 +126,17 @@ mod tests {
         assert!(err.contains("kernel_path") && err.contains("sse9"), "{err}");
         assert_eq!(KernelPath::best_supported(), KernelPath::supported().next().unwrap());
     }
+
+    /// Under an emulated CPU (scripts/test-kernels-emulated.sh) the detection picks its path.
+    #[test]
+    fn detects_the_expected_path() {
+        if let Ok(expected) = std::env::var("ATA_EXPECT_KERNEL_PATH") {
+            assert_eq!(KernelPath::best_supported().name(), expected);
+            let unsupported: Vec<_> =
+                KernelPath::ALL.iter().filter(|p| !p.is_supported()).collect();
+            for path in unsupported {
+                assert!(KernelPath::from_name(path.name()).is_err(), "{path} accepted");
+            }
+        }
+    }
 }
