@@ -168,7 +168,7 @@ def test_encoding_rejects_non_rgb8(bad: np.ndarray, match: str) -> None:
 def test_intrinsics_from_fovy_is_robosuites() -> None:
     k = Intrinsics.from_fovy(45.0, 256, 128)
     assert k.fx == pytest.approx(0.5 * 128 / math.tan(math.radians(22.5)))
-    assert (k.fy, k.cx, k.cy) == (k.fx, 128.0, 64.0)
+    assert (k.fy, k.cx, k.cy) == (k.fx, 127.5, 63.5)
     assert Intrinsics.from_matrix(k.matrix()) == k
 
 

@@ -36,7 +36,9 @@ impl Intrinsics {
     }
 
     /// Intrinsics from a vertical field of view (robosuite / MuJoCo convention):
-    /// `f = 0.5 · H / tan(fovy / 2)`, principal point at the image centre.
+    /// `f = 0.5 · H / tan(fovy / 2)`, principal point at the image centre, which in ata's pixel
+    /// coordinates (pixel `(r, c)` at `(u, v) = (c, r)`) is `((W − 1) / 2, (H − 1) / 2)`;
+    /// robosuite's `get_camera_intrinsic_matrix` reports `W / 2`, half a pixel off.
     pub fn from_fovy(fovy_deg: f64, width: u32, height: u32) -> Result<Self, GuidanceError> {
         if !(fovy_deg > 0.0 && fovy_deg < 180.0) {
             return Err(GuidanceError::new(
@@ -45,7 +47,7 @@ impl Intrinsics {
             ));
         }
         let f = 0.5 * f64::from(height) / (fovy_deg.to_radians() / 2.0).tan();
-        Self::new(f, f, f64::from(width) / 2.0, f64::from(height) / 2.0)
+        Self::new(f, f, (f64::from(width) - 1.0) / 2.0, (f64::from(height) - 1.0) / 2.0)
     }
 }
 
@@ -302,6 +304,6 @@ mod tests {
         assert_eq!(Intrinsics::new(1.0, -1.0, 0.0, 0.0).unwrap_err().field, "fy");
         assert_eq!(Intrinsics::new(1.0, 1.0, f64::NAN, 0.0).unwrap_err().field, "cx");
         let k = Intrinsics::from_fovy(90.0, 256, 256).unwrap();
-        assert!((k.fx - 128.0).abs() < 1e-9 && k.cx == 128.0);
+        assert!((k.fx - 128.0).abs() < 1e-9 && k.cx == 127.5 && k.cy == 127.5);
     }
 }

@@ -111,9 +111,14 @@ class Intrinsics:
 
     @classmethod
     def from_fovy(cls, fovy_deg: float, width: int, height: int) -> Intrinsics:
-        """robosuite / MuJoCo: ``fx = fy = 0.5 H / tan(fovy / 2)``, principal point at ``(W/2, H/2)``."""
+        """robosuite / MuJoCo: ``fx = fy = 0.5 H / tan(fovy / 2)``, principal point at the image centre.
+
+        In ata's pixel coordinates (pixel ``(r, c)`` at ``(u, v) = (c, r)``) the centre is
+        ``((W - 1) / 2, (H - 1) / 2)``; robosuite's ``get_camera_intrinsic_matrix`` reports
+        ``W / 2``, half a pixel off.
+        """
         f = 0.5 * height / math.tan(math.radians(fovy_deg) / 2.0)
-        return cls(fx=f, fy=f, cx=width / 2.0, cy=height / 2.0)
+        return cls(fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0)
 
     @classmethod
     def from_matrix(cls, k: npt.ArrayLike) -> Intrinsics:
