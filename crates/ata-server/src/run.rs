@@ -316,7 +316,8 @@ async fn start_with_collectors(
         tracing::info!("server stopped");
         Ok(())
     });
-    tracing::info!(%addr, metrics = ?metrics_addr, "ata middleware listening");
+    let kernels = ata_guidance::KernelPath::current();
+    tracing::info!(%addr, metrics = ?metrics_addr, %kernels, "ata middleware listening");
     Ok(RunningServer { addr, metrics_addr, openpi_addr, view_addr, shutdown: shutdown_tx, task })
 }
 
