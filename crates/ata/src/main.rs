@@ -43,7 +43,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     if let Some(name) = &cli.kernel_path {
         let chosen = ata_guidance::KernelPath::from_name(name)
-            .and_then(|path| ata_guidance::KernelPath::set_current(path));
+            .and_then(ata_guidance::KernelPath::set_current);
         if let Err(e) = chosen {
             eprintln!("error: --kernel-path: {e}");
             return ExitCode::from(2);
