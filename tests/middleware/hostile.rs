@@ -95,24 +95,26 @@ impl Served {
         self.child.try_wait().unwrap().is_none()
     }
 
+    /// A `/proc/PID/status` value, KiB (0 once the process is gone).
     fn status_kib(&self, key: &str) -> u64 {
-        let s = std::fs::read_to_string(format!("/proc/{}/status", self.pid())).unwrap();
-        let line = s.lines().find(|l| l.starts_with(key)).unwrap();
-        line.split_whitespace().nth(1).unwrap().parse().unwrap()
+        let s = std::fs::read_to_string(format!("/proc/{}/status", self.pid())).unwrap_or_default();
+        let line = s.lines().find(|l| l.starts_with(key));
+        line.and_then(|l| l.split_whitespace().nth(1)?.parse().ok()).unwrap_or(0)
     }
 
     /// Resets the peak RSS to the current RSS; returns the current RSS, KiB.
     fn reset_peak(&self) -> u64 {
-        std::fs::write(format!("/proc/{}/clear_refs", self.pid()), "5").unwrap();
+        let _ = std::fs::write(format!("/proc/{}/clear_refs", self.pid()), "5");
         self.status_kib("VmRSS:")
     }
 
     /// CPU time (user + system) so far.
     fn cpu(&self) -> Duration {
-        let s = std::fs::read_to_string(format!("/proc/{}/stat", self.pid())).unwrap();
-        let fields: Vec<&str> = s.rsplit_once(") ").unwrap().1.split_whitespace().collect();
-        let ticks: u64 = fields[11].parse::<u64>().unwrap() + fields[12].parse::<u64>().unwrap();
-        Duration::from_millis(ticks * 10)
+        let s = std::fs::read_to_string(format!("/proc/{}/stat", self.pid())).unwrap_or_default();
+        let fields: Vec<&str> =
+            s.rsplit_once(") ").map_or("", |f| f.1).split_whitespace().collect();
+        let tick = |i: usize| fields.get(i).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+        Duration::from_millis((tick(11) + tick(12)) * 10)
     }
 
     fn log_bytes(&self) -> u64 {
@@ -133,19 +135,30 @@ impl Drop for Served {
     }
 }
 
-/// Runs `attack` against `s`; prints and returns (peak RSS growth MiB, CPU s).
-async fn measured<F: std::future::Future<Output = ()>>(
-    s: &Served,
+/// Runs `attack` against `s`; prints its figure (peak RSS growth MiB, CPU s, the answer's
+/// code and whether the process survived) before anything is asserted, and returns the
+/// answer and the peak.
+async fn measured<T, F: std::future::Future<Output = Result<T, tonic::Status>>>(
+    s: &mut Served,
     name: &str,
     attack: F,
-) -> (f64, f64) {
+) -> (Result<T, tonic::Status>, f64) {
     let before = s.reset_peak();
     let cpu = s.cpu();
-    attack.await;
-    let peak = (s.status_kib("VmHWM:").saturating_sub(before)) as f64 / 1024.0;
-    let cpu = (s.cpu() - cpu).as_secs_f64();
-    eprintln!("FIGURE {name}: +{peak:.1} MiB peak RSS, {cpu:.2} s CPU");
-    (peak, cpu)
+    let answer = attack.await;
+    let alive = s.alive();
+    let peak = if alive {
+        s.status_kib("VmHWM:").saturating_sub(before) as f64 / 1024.0
+    } else {
+        f64::NAN
+    };
+    let cpu = if alive { s.cpu().saturating_sub(cpu).as_secs_f64() } else { f64::NAN };
+    let code = answer.as_ref().map_or_else(|e| format!("{:?}", e.code()), |_| "Ok".into());
+    eprintln!(
+        "FIGURE {name}: +{peak:.1} MiB peak RSS, {cpu:.2} s CPU, answer {code}, {}",
+        if alive { "alive" } else { "PROCESS DIED" }
+    );
+    (answer, peak)
 }
 
 /// Sends pre-encoded request bytes (a message the client could not afford to build).
@@ -216,12 +229,14 @@ async fn amplification_is_refused_before_it_costs_memory() {
     client.describe(pb::DescribeRequest {}).await.unwrap();
     // 2M empty `cameras` entries: 4 MiB on the wire.
     let body = empty_frames(2 << 20);
-    let (peak, _) = measured(&s, "2M empty cameras (4 MiB)", async {
-        let status = raw_act(s.addr, body.clone()).await;
-        assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
-        assert!(status.message().contains("cameras: more than 256"), "{}", status.message());
+    let addr = s.addr;
+    let (status, peak) = measured(&mut s, "2M empty cameras (4 MiB)", async {
+        Err::<(), _>(raw_act(addr, body).await)
     })
     .await;
+    let status = status.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(status.message().contains("cameras: more than 256"), "{}", status.message());
     assert!(peak < 128.0, "+{peak} MiB for a 4 MiB request");
 
     // Eight frames with unknown names, each a 57 KiB PNG of 4096 x 4096 pixels.
@@ -237,12 +252,10 @@ async fn amplification_is_refused_before_it_costs_memory() {
     };
     let obs = pb::Observation { cameras: (0..8).map(frame).collect(), ..Default::default() };
     let act = pb::ActRequest { observation: Some(obs), step: Some(0), ..Default::default() };
-    let (peak, _) = measured(&s, "8 unknown 4096² PNG frames", async {
-        let e = client.act(act.clone()).await.unwrap_err();
-        assert_eq!(e.code(), Code::InvalidArgument);
-        assert!(e.message().contains("unknown camera \"cam0\""), "{}", e.message());
-    })
-    .await;
+    let (e, peak) = measured(&mut s, "8 unknown 4096² PNG frames", client.act(act.clone())).await;
+    let e = e.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("unknown camera \"cam0\""), "{}", e.message());
     assert!(peak < 64.0, "+{peak} MiB");
     // The same frame under a known name whose declared size does not fit: refused from the
     // header, not decoded.
@@ -250,16 +263,10 @@ async fn amplification_is_refused_before_it_costs_memory() {
     let obs = known.observation.as_mut().unwrap();
     obs.cameras.truncate(1);
     obs.cameras[0].name = "agentview".into();
-    let (peak, _) = measured(&s, "one 4096² PNG for a 224² camera", async {
-        let e = client.act(known).await.unwrap_err();
-        assert_eq!(e.code(), Code::InvalidArgument);
-        assert!(
-            e.message().contains("4096x4096 but the backend expects 224x224"),
-            "{}",
-            e.message()
-        );
-    })
-    .await;
+    let (e, peak) = measured(&mut s, "one 4096² PNG for a 224² camera", client.act(known)).await;
+    let e = e.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("4096x4096 but the backend expects 224x224"), "{}", e.message());
     assert!(peak < 64.0, "+{peak} MiB");
 
     // Duplicated guided cameras in overrides: 1000 (past the wire limit) and 2.
@@ -272,12 +279,11 @@ async fn amplification_is_refused_before_it_costs_memory() {
             overrides: Some(overrides),
             ..Default::default()
         };
-        let (peak, _) = measured(&s, &format!("overrides.cameras = [agentview] x {n}"), async {
-            let e = client.act(act).await.unwrap_err();
-            assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
-            assert!(e.message().contains("cameras"), "{}", e.message());
-        })
-        .await;
+        let name = format!("overrides.cameras = [agentview] x {n}");
+        let (e, peak) = measured(&mut s, &name, client.act(act)).await;
+        let e = e.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        assert!(e.message().contains("cameras"), "{}", e.message());
         assert!(peak < 64.0, "+{peak} MiB");
     }
     // Still serving the honest.
@@ -293,6 +299,7 @@ async fn echoed_input_is_cut_and_bad_enums_and_images_are_refused() {
     let mut client = s.client().await;
     let end = pb::EndEpisodeRequest { episode_id: "x".repeat(100_000) };
     let e = client.end_episode(end).await.unwrap_err();
+    eprintln!("FIGURE 100 KB episode id: {:?}, {} bytes of message", e.code(), e.message().len());
     assert_eq!(e.code(), Code::NotFound, "{e:?}");
     assert!(e.message().len() < 1100, "{} bytes", e.message().len());
     let mut act =
@@ -313,7 +320,9 @@ async fn echoed_input_is_cut_and_bad_enums_and_images_are_refused() {
             "preset",
         ),
     ] {
-        let e = client.start_episode(start(o)).await.unwrap_err();
+        let r = client.start_episode(start(o)).await;
+        eprintln!("FIGURE overrides.{field}: {:?}", r.as_ref().map(|_| ()).map_err(|e| e.code()));
+        let e = r.unwrap_err();
         assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
         assert!(e.message().starts_with(&format!("overrides.{field}")), "{}", e.message());
         assert!(e.message().len() < 1100);
@@ -335,7 +344,9 @@ async fn echoed_input_is_cut_and_bad_enums_and_images_are_refused() {
         obs.cameras[0].image =
             Some(pb::Image { encoding: encoding as i32, data, ..Default::default() });
         let act = pb::ActRequest { observation: Some(obs), step: Some(0), ..Default::default() };
-        let e = client.act(act).await.unwrap_err();
+        let r = client.act(act).await;
+        eprintln!("FIGURE {says}: {:?}", r.as_ref().map(|_| ()).map_err(|e| e.code()));
+        let e = r.unwrap_err();
         assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
         assert!(e.message().contains(says), "{}", e.message());
     }
@@ -479,22 +490,19 @@ async fn no_backend_reply_crashes_the_middleware() {
         let mut obs = observation(1);
         obs.cameras.truncate(1);
         let act = pb::ActRequest { observation: Some(obs), step: Some(0), ..Default::default() };
-        let mut answer = None;
-        measured(&s, &format!("hostile backend: {case}"), async {
+        let (answer, _) = measured(&mut s, &format!("hostile backend: {case}"), async {
             for _ in 0..50 {
                 match client.act(act.clone()).await {
                     Err(e) if e.code() == Code::Unavailable && !e.message().contains("limit") => {
                         tokio::time::sleep(Duration::from_millis(50)).await;
                     }
-                    r => {
-                        answer = Some(r.map(|r| r.into_inner()));
-                        break;
-                    }
+                    r => return r.map(|r| r.into_inner()),
                 }
             }
+            Err(tonic::Status::unavailable("never described"))
         })
         .await;
-        match answer.expect("an answer") {
+        match answer {
             Err(e) => {
                 assert_eq!(e.code(), Code::Unavailable, "{e:?}");
                 assert!(e.message().contains("limit is 65536"), "{}", e.message());
