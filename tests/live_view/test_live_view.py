@@ -53,7 +53,10 @@ def test_json_and_png_follow_the_episode(serve: Callable[..., Server]) -> None:
         with client.episode() as ep:
             ep.act(**obs.kwargs())
             first = episodes(s)
-            assert [e["id"] for e in first] == [ep.id]
+            # The page shows a keyed hash of the episode id (a view id), never the id itself:
+            # an episode id lets its holder act on the episode.
+            assert len(first) == 1 and first[0]["id"] != ep.id and ep.id not in json.dumps(first)
+            view = first[0]["id"]
             assert first[0]["step"] == 0 and first[0]["counters"]["attention_steps"] == 1
             for _ in range(4):
                 time.sleep(CAPTURE_INTERVAL_S)  # pixels are copied at most every 100 ms
@@ -68,16 +71,17 @@ def test_json_and_png_follow_the_episode(serve: Callable[..., Server]) -> None:
             assert (cam["frame_step"], cam["attention_step"], cam["action_step"],
                     cam["guided_step"]) == (4, 4, 3, 4)
 
-            frame = png(s, ep.id, "agentview", "frame")
+            frame = png(s, view, "agentview", "frame")
+            assert np.array_equal(np.asarray(png(s, ep.id, "agentview", "frame")), np.asarray(frame))
             assert frame.mode == "RGB" and frame.size == (224, 224)
             sent = obs.images["agentview"]
             assert np.array_equal(np.asarray(frame), sent), "the frame is the one sent, lossless"
             for kind in ("attention", "action"):
-                mask = np.asarray(png(s, ep.id, "agentview", kind))
+                mask = np.asarray(png(s, view, "agentview", kind))
                 assert mask.shape == (224, 224) and mask.dtype == np.uint8
                 assert mask.std() > 10, f"{kind} mask is not flat"
                 assert int(mask.max()) - int(mask.min()) > 64, (kind, mask.min(), mask.max())
-            guided = np.asarray(png(s, ep.id, "agentview", "guided")).astype(int)
+            guided = np.asarray(png(s, view, "agentview", "guided")).astype(int)
             assert guided.shape == (224, 224, 3)
             assert np.abs(guided - sent).mean() > 5, "guidance changed the frame"
             with pytest.raises(urllib.error.HTTPError) as e:
