@@ -517,8 +517,7 @@ explicit_simd! {
         avx2: for_each_row!(dst, src, rows3, diffs3, taps, bg, |d, s, a, dd, t| {
             let done = match order {
                 SlotOrder::Unpack32 => crate::simd256::lerp_blend_unpacked(d, s, a, dd, t, bg),
-                SlotOrder::Natural => crate::simd256::lerp_blend(d, s, a, dd, t, bg),
-                SlotOrder::Unpack64 => 0,
+                SlotOrder::Natural | SlotOrder::Unpack64 => 0,
             };
             lerp_blend_rest(d, s, a, dd, t, bg, order, done);
         }),
@@ -578,9 +577,8 @@ explicit_simd! {
         avx2: {
             let _ = (first, idx);
             let done = match order {
-                SlotOrder::Natural => crate::simd256::spread3(out, px),
                 SlotOrder::Unpack32 => crate::simd256::spread_unpacked(out, px),
-                SlotOrder::Unpack64 => 0,
+                SlotOrder::Natural | SlotOrder::Unpack64 => 0,
             };
             spread_slots_rest(out, px, slot_pixel, done)
         },

@@ -5,19 +5,17 @@
 //!
 //! The fused rows widen bytes with `vpunpck{l,h}bw` and narrow them with `vpackuswb`, which undo
 //! each other per 128-bit lane, so their per-channel arrays are in the unpack order of
-//! `kernels::SlotOrder::Unpack32` (the natural-order kernels widen with `vpmovzxbw` and narrow
-//! with `vpackuswb` + `vpermq`). Per-pixel weights reach the three channels of their pixel
+//! `kernels::SlotOrder::Unpack32` (other orders take the portable code). Per-pixel weights reach the three channels of their pixel
 //! through in-lane byte shuffles (`vpshufb`), AVX2 having no `vpermw`.
 
 use std::arch::x86_64::{
-    __m128i, __m256, __m256i, _mm256_add_epi16, _mm256_add_ps, _mm256_blendv_ps,
-    _mm256_castsi256_ps, _mm256_castsi256_si128, _mm256_cmpgt_epi32, _mm256_cvtepu8_epi16,
-    _mm256_cvtps_epi32, _mm256_fmadd_ps, _mm256_fnmadd_ps, _mm256_max_epi16, _mm256_min_ps,
-    _mm256_mul_ps, _mm256_mulhrs_epi16, _mm256_packs_epi32, _mm256_packus_epi16,
-    _mm256_permute2x128_si256, _mm256_permute4x64_epi64, _mm256_permutevar8x32_ps, _mm256_rsqrt_ps,
-    _mm256_set1_epi16, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_si256,
-    _mm256_shuffle_epi8, _mm256_sub_epi16, _mm256_sub_ps, _mm256_unpackhi_epi8,
-    _mm256_unpacklo_epi8,
+    __m256, __m256i, _mm256_add_epi16, _mm256_add_ps, _mm256_blendv_ps, _mm256_castsi256_ps,
+    _mm256_castsi256_si128, _mm256_cmpgt_epi32, _mm256_cvtps_epi32, _mm256_fmadd_ps,
+    _mm256_fnmadd_ps, _mm256_max_epi16, _mm256_min_ps, _mm256_mul_ps, _mm256_mulhrs_epi16,
+    _mm256_packs_epi32, _mm256_packus_epi16, _mm256_permute2x128_si256, _mm256_permute4x64_epi64,
+    _mm256_permutevar8x32_ps, _mm256_rsqrt_ps, _mm256_set1_epi16, _mm256_set1_epi32,
+    _mm256_set1_ps, _mm256_setzero_si256, _mm256_shuffle_epi8, _mm256_sub_epi16, _mm256_sub_ps,
+    _mm256_unpackhi_epi8, _mm256_unpacklo_epi8,
 };
 
 use crate::kernels::ConeWeights;
@@ -45,52 +43,6 @@ fn load_epi16(s: &[i16]) -> __m256i {
 fn store_epi16(d: &mut [i16], v: __m256i) {
     bytemuck::cast_slice_mut::<i16, u8>(&mut d[..16]).copy_from_slice(bytemuck::bytes_of(&v));
 }
-
-/// 16 bytes, zero-extended to 16 × i16.
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-fn load_u8x16(s: &[u8]) -> __m256i {
-    let v: __m128i = bytemuck::pod_read_unaligned(&s[..16]);
-    _mm256_cvtepu8_epi16(v)
-}
-
-/// Two registers of 16 × i16 (values in 0..=255, or saturated to it) as 32 bytes, in order.
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-fn store_u8x32(d: &mut [u8], lo: __m256i, hi: __m256i) {
-    let packed = _mm256_permute4x64_epi64::<0xD8>(_mm256_packus_epi16(lo, hi));
-    d[..32].copy_from_slice(bytemuck::bytes_of(&packed));
-}
-
-/// `vpshufb` tables spreading 16 pixel weights (i16, natural order) over their 48 interleaved
-/// RGB channels, one per output register `k`: register `k` takes channel `16k + i` from pixel
-/// `(16k + i) / 3`. Its source is lane 0 broadcast (`k = 0`), the register as is (`k = 1`) or
-/// lane 1 broadcast (`k = 2`): each output lane then finds its pixels in its own lane.
-const SPREAD: [[i8; 32]; 3] = {
-    let mut t = [[0i8; 32]; 3];
-    let mut k = 0;
-    while k < 3 {
-        let mut i = 0;
-        while i < 16 {
-            let pixel = (16 * k + i) / 3;
-            let lane = i / 8;
-            // The pixel's position inside the lane the shuffle reads from.
-            let at = match k {
-                0 => pixel,
-                1 => pixel - 8 * lane,
-                _ => pixel - 8,
-            };
-            let mut b = 0;
-            while b < 2 {
-                t[k][2 * i + b] = (2 * at + b) as i8;
-                b += 1;
-            }
-            i += 1;
-        }
-        k += 1;
-    }
-    t
-};
 
 /// `vpshufb` tables of the cone kernel: for each 32-channel group `g` of a 32-pixel block and
 /// each half (`vpunpcklbw`: channels `32g + 16L + e`, `vpunpckhbw`: `32g + 16L + 8 + e` in lane
@@ -125,25 +77,6 @@ const CONE_SPREAD: [[i8; 32]; 6] = {
 #[target_feature(enable = "avx2,fma")]
 fn cone_tables() -> [__m256i; 6] {
     CONE_SPREAD.map(|t| bytemuck::pod_read_unaligned(bytemuck::cast_slice(&t)))
-}
-
-/// The three registers of channel weights (48 channels) of 16 pixel weights in natural order.
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-fn spread48(w: __m256i, tables: &[__m256i; 3]) -> [__m256i; 3] {
-    let lo = _mm256_permute2x128_si256::<0x00>(w, w);
-    let hi = _mm256_permute2x128_si256::<0x11>(w, w);
-    [
-        _mm256_shuffle_epi8(lo, tables[0]),
-        _mm256_shuffle_epi8(w, tables[1]),
-        _mm256_shuffle_epi8(hi, tables[2]),
-    ]
-}
-
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-fn spread_tables() -> [__m256i; 3] {
-    SPREAD.map(|t| bytemuck::pod_read_unaligned(bytemuck::cast_slice(&t)))
 }
 
 /// Broadcast constants of the cone kernel.
@@ -252,42 +185,6 @@ fn store_order(packed: __m256i) -> __m256i {
     _mm256_permute4x64_epi64::<0x08>(packed)
 }
 
-/// Attention guidance's fused row in natural channel order, as `simd512::lerp_blend`: weight
-/// `w = a + round(d · t / 2¹⁵)` per channel, then `dst = bg + round((src − bg) · w / 2¹⁵)`.
-/// Whole 32-channel blocks only; returns how many channels were done.
-#[target_feature(enable = "avx2,fma")]
-pub(crate) fn lerp_blend(
-    dst: &mut [u8],
-    src: &[u8],
-    a: &[i16],
-    d: &[i16],
-    t: i16,
-    bg: &[i16],
-) -> usize {
-    let n = dst.len().min(src.len()).min(a.len()).min(d.len()).min(bg.len()) / 32 * 32;
-    let tv = _mm256_set1_epi16(t);
-    for ((((o, s), a), d), b) in dst[..n]
-        .chunks_exact_mut(32)
-        .zip(src[..n].chunks_exact(32))
-        .zip(a[..n].chunks_exact(32))
-        .zip(d[..n].chunks_exact(32))
-        .zip(bg[..n].chunks_exact(32))
-    {
-        let y: [__m256i; 2] = std::array::from_fn(|h| {
-            let at = 16 * h;
-            let w = _mm256_add_epi16(
-                load_epi16(&a[at..]),
-                _mm256_mulhrs_epi16(load_epi16(&d[at..]), tv),
-            );
-            let bgv = load_epi16(&b[at..]);
-            let x = _mm256_sub_epi16(load_u8x16(&s[at..]), bgv);
-            _mm256_add_epi16(_mm256_mulhrs_epi16(x, w), bgv)
-        });
-        store_u8x32(o, y[0], y[1]);
-    }
-    n
-}
-
 /// One grid row (at most 16 cells) interpolated at every pixel and converted to Q15, as
 /// `simd512::lerp_q15_row16`: `out[j] = q15(row[i0[j]] + t[j] · (row[i1[j]] − row[i0[j]]))`,
 /// the cells gathered by two `vpermps` and a blend per 8 pixels. Whole 8-pixel chunks only;
@@ -330,21 +227,6 @@ pub(crate) fn lerp_q15_row16(
         bytemuck::cast_slice_mut::<i16, u8>(o).copy_from_slice(bytemuck::bytes_of(&q16));
     }
     n
-}
-
-/// Per-pixel Q15 weights spread over the channels of their pixels in natural order:
-/// `out[j] = px[j / 3]`. Whole 48-channel blocks only, while `px` holds the 16 pixels of the
-/// block; returns how many channels were done.
-#[target_feature(enable = "avx2,fma")]
-pub(crate) fn spread3(out: &mut [i16], px: &[i16]) -> usize {
-    let tables = spread_tables();
-    let blocks = (out.len() / 48).min(px.len() / 16);
-    for (o, p) in out.chunks_exact_mut(48).zip(px.chunks_exact(16)).take(blocks) {
-        for (k, v) in spread48(load_epi16(p), &tables).into_iter().enumerate() {
-            store_epi16(&mut o[16 * k..], v);
-        }
-    }
-    48 * blocks
 }
 
 /// [`lerp_blend`] over whole 32-channel blocks stored in [`crate::kernels::SlotOrder::Unpack32`]
