@@ -1,5 +1,5 @@
-"""Reads the deployment files (Dockerfiles, Compose files, README) and runs a Compose
-project's services as local processes on loopback.
+"""Reads the deployment files (Dockerfiles, Compose files, docs/deployment.md) and runs a
+Compose project's services as local processes on loopback.
 
 No container engine runs on the test machines, so :class:`LocalStack` starts the same
 processes a ``docker compose up`` would: each service's command (the image's ENTRYPOINT plus
@@ -212,15 +212,18 @@ def start_order(project: dict[str, Any]) -> list[str]:
     return order
 
 
-# --- README -----------------------------------------------------------------------------------
+# --- docs/deployment.md -----------------------------------------------------------------------
+
+#: The deployment guide: what the images run is documented there.
+DEPLOYMENT_DOC = REPO / "docs" / "deployment.md"
 
 
-def readme_section(title: str) -> str:
-    """The text of README section ``## title`` (up to the next ``## ``)."""
-    text = (REPO / "README.md").read_text()
+def deployment_doc_section(title: str) -> str:
+    """The text of section ``## title`` of ``docs/deployment.md`` (up to the next ``## ``)."""
+    text = DEPLOYMENT_DOC.read_text()
     m = re.search(rf"^## {re.escape(title)}\n(.*?)(?=^## |\Z)", text, flags=re.M | re.S)
     if m is None:
-        raise AssertionError(f"README.md has no section '## {title}'")
+        raise AssertionError(f"docs/deployment.md has no section '## {title}'")
     return m.group(1)
 
 

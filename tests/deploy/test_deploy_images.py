@@ -1,4 +1,4 @@
-"""The Dockerfiles: their ENTRYPOINT/CMD and HEALTHCHECK are the commands the README
+"""The Dockerfiles: their ENTRYPOINT/CMD and HEALTHCHECK are the commands docs/deployment.md
 documents, those commands exist locally, and what the images copy and point at exists."""
 
 from __future__ import annotations
@@ -9,14 +9,17 @@ from pathlib import Path
 
 import pytest
 
-from deploy_support import DEPLOY, REPO, Image, ata_bin, code_lines, ort_dir, parse_dockerfile, readme_section
+from deploy_support import (
+    DEPLOY, REPO, Image, ata_bin, code_lines, deployment_doc_section, ort_dir, parse_dockerfile,
+)
 
 ATA = DEPLOY / "ata.Dockerfile"
 POLICY = DEPLOY / "policy.Dockerfile"
 
 
 def documented() -> list[str]:
-    return code_lines(readme_section("Deploying with containers"))
+    """The commands in the code blocks of docs/deployment.md's "Container images" section."""
+    return code_lines(deployment_doc_section("Container images"))
 
 
 @pytest.mark.parametrize("path", [ATA, POLICY], ids=lambda p: p.name)
@@ -25,8 +28,8 @@ def test_image_commands_are_the_documented_ones(path: Path) -> None:
     run = " ".join(image.entrypoint + image.cmd)
     check = " ".join(image.healthcheck)
     assert run and check, f"{path.name}: needs a command and a HEALTHCHECK"
-    assert run in documented(), f"{path.name} runs `{run}`; README documents {documented()}"
-    assert check in documented(), f"{path.name} checks `{check}`; README documents {documented()}"
+    assert run in documented(), f"{path.name} runs `{run}`; docs/deployment.md documents {documented()}"
+    assert check in documented(), f"{path.name} checks `{check}`; docs/deployment.md documents {documented()}"
 
 
 def test_the_ata_image() -> None:
