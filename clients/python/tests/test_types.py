@@ -441,3 +441,12 @@ def test_client_checks_arguments_before_calling() -> None:
             c.act_in("", {"agentview": np.zeros((4, 4, 3), np.uint8)})
         with pytest.raises(UnavailableError):  # and a call to a closed port maps to UNAVAILABLE
             c.describe()
+
+
+def test_types_re_exports_the_service_types() -> None:
+    from ata_client import service_types, types
+
+    assert set(service_types.__all__) <= set(types.__all__)
+    for name in service_types.__all__:
+        assert getattr(types, name) is getattr(service_types, name), name
+    assert all(hasattr(types, name) for name in types.__all__)

@@ -8,7 +8,7 @@
 The protocol (``proto/ata/v1/IPC.md``) carries the ``ata.v1.PolicyBackend`` messages as
 length-prefixed frames on a Unix-domain socket, without HTTP/2.  The policy object, the
 decoding and checks, and the status codes are those of :class:`ata_client.backend.BackendServer`
-(the same :class:`~ata_client.backend.PolicyServicer` answers both).
+(the same :class:`~ata_client.servicer.PolicyServicer` answers both).
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from typing import Any, NoReturn
 
 import grpc
 
-from .backend import PolicyServicer
 from .proto import backend_pb2
+from .servicer import PolicyServicer
 
 __all__ = ["HEADER", "MAGIC", "METHODS", "IpcServer", "ipc_path"]
 

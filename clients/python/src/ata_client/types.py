@@ -26,29 +26,65 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from . import service_types
 from .errors import InvalidArgumentError
 from .images import Encoding, decode_image, encode_image
 from .proto import backend_pb2, types_pb2
-from .service_types import *  # noqa: F403  (re-exported: the service half of these types)
 
+# the service half of these types, re-exported (ata_client.service_types.__all__)
+from .service_types import (
+    ActResult,
+    BackendInfo,
+    CameraSpec,
+    Description,
+    EpisodeSummary,
+    FailMode,
+    GuidanceConfig,
+    GuidanceOverrides,
+    GuidanceReport,
+    Limits,
+    Outcome,
+    StageTimings,
+    Strategy,
+    StrategyReport,
+    TokenLayout,
+    actions_from_proto,
+    actions_to_proto,
+)
+
+# with the names re-exported from ata_client.service_types (the whole of its __all__)
 __all__ = [
+    "ActResult",
     "AxisAngle",
+    "BackendInfo",
     "CallContext",
     "CameraFrame",
     "CameraParams",
+    "CameraSpec",
+    "Description",
     "EefPose",
+    "EpisodeSummary",
+    "FailMode",
+    "GuidanceConfig",
+    "GuidanceOverrides",
+    "GuidanceReport",
     "ImageTransform",
     "Intrinsics",
+    "Limits",
     "Observation",
     "Orientation",
+    "Outcome",
     "Quaternion",
     "RobotState",
     "RotationMatrix",
+    "StageTimings",
+    "Strategy",
+    "StrategyReport",
+    "TokenLayout",
+    "actions_from_proto",
+    "actions_to_proto",
     "observation_from_proto",
     "observation_to_proto",
 ]
-__all__ += service_types.__all__
 
 FloatArray = npt.NDArray[np.float64]
 
