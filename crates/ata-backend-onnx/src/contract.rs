@@ -679,5 +679,4 @@ impl Contract {
 }
 
 #[cfg(test)]
-#[path = "contract_tests.rs"]
 mod tests;

@@ -363,7 +363,7 @@ fn cone_mask(
 }
 
 #[cfg(test)]
-#[path = "action_fused_tests.rs"]
+#[path = "action/tests.rs"]
 mod fused_tests;
 
 #[cfg(test)]
