@@ -14,3 +14,5 @@ echo "== mypy"
 (cd clients/python && ../../.venv/bin/python -m mypy src)
 (cd clients/sim && ../../.venv/bin/python -m mypy src)
 (cd clients/libero && ../../.venv/bin/python -m mypy src)  # LIBERO itself lives in .venv-libero: its imports are untyped here
+echo "== module graph of ata-server (no import circle)"
+python3 scripts/module_graph.py crates/ata-server/src > /dev/null || python3 scripts/module_graph.py crates/ata-server/src

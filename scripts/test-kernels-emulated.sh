@@ -10,12 +10,25 @@ if ! command -v qemu-x86_64 >/dev/null; then
   echo "warning: qemu-x86_64 not found (Debian package qemu-user): emulated-CPU kernel tests skipped" >&2
   exit 0
 fi
-bin=$(cargo test --locked -p ata-guidance --lib --no-run --message-format=json 2>/dev/null \
-  | .venv/bin/python -c 'import json, sys
-for line in sys.stdin:
+# The test binary `cargo test --workspace` built (same features, nothing rebuilt); cargo's own
+# messages go to a log that is printed if it fails.
+log=$(mktemp)
+if ! cargo test --workspace --locked --no-run --message-format=json > "$log.json" 2> "$log"; then
+  echo "error: cargo test --no-run failed:" >&2
+  cat "$log" >&2
+  exit 1
+fi
+bin=$(.venv/bin/python -c 'import json, sys
+for line in open(sys.argv[1]):
     m = json.loads(line)
-    if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["name"] == "ata_guidance":
-        print(m["executable"])')
+    if (m.get("reason") == "compiler-artifact" and m.get("executable")
+            and m["target"]["name"] == "ata_guidance" and m["target"]["kind"] == ["lib"]):
+        print(m["executable"])' "$log.json" | head -n 1)
+rm -f "$log" "$log.json"
+if [ -z "$bin" ]; then
+  echo "error: no ata-guidance unit-test binary among cargo's artifacts" >&2
+  exit 1
+fi
 # EPYC Rome (Zen 2) without the features qemu's TCG does not emulate (it warns about each on
 # every thread otherwise); AVX2, FMA and F16C stay.
 rome=EPYC-Rome,-rdseed,-sha-ni,-rdpid,-fxsr-opt,-misalignsse,-3dnowprefetch,-osvw,-topoext

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The test command: set-up, then every Rust and Python test of the project.
 set -euo pipefail
+trap 'rc=$?; m="== test.sh: failed (exit $rc) at line $LINENO: $BASH_COMMAND"; echo "$m"; echo "$m" >&2' ERR
 cd "$(dirname "$0")/.."
 
 scripts/setup.sh --torch
@@ -10,6 +11,7 @@ echo "== cargo build"
 cargo build --workspace --all-targets --locked
 echo "== cargo test"
 cargo test --workspace --locked
+echo "== ata-guidance unit tests on emulated CPUs"
 scripts/test-kernels-emulated.sh
 echo "== fuzz smoke (10 s per target; the long run is scripts/fuzz.sh --long)"
 scripts/fuzz.sh --smoke

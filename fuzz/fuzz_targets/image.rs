@@ -5,7 +5,7 @@
 #![no_main]
 
 use ata_backend_grpc::DecodeLimits;
-use ata_backend_grpc::convert::image_from_proto;
+use ata_proto::convert::image_from_proto;
 use ata_proto::v1 as pb;
 use libfuzzer_sys::fuzz_target;
 

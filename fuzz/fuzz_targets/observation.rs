@@ -6,7 +6,7 @@
 
 use ata_backend_core::{BackendInfo, CameraSpec, TokenLayout};
 use ata_backend_grpc::DecodeLimits;
-use ata_backend_grpc::convert::{check_observation, observation_from_proto};
+use ata_proto::convert::{check_observation, observation_from_proto};
 use ata_proto::v1 as pb;
 use libfuzzer_sys::fuzz_target;
 use prost::Message;

@@ -5,7 +5,7 @@
 #![no_main]
 
 use ata_backend_grpc::DecodeLimits;
-use ata_backend_grpc::convert::observation_from_proto;
+use ata_proto::convert::observation_from_proto;
 use ata_openpi::codec::decode_observation;
 use ata_openpi::{Mapper, OpenpiConfig};
 use libfuzzer_sys::fuzz_target;

@@ -7,7 +7,7 @@
 #![no_main]
 
 use ata_backend_core::{BackendInfo, CameraSpec, TokenLayout};
-use ata_backend_grpc::convert::{
+use ata_proto::convert::{
     attention_from_proto, info_from_proto, predict_response_from_proto,
 };
 use ata_proto::codec::decode_checked;

@@ -74,6 +74,11 @@ async fn unary_episode_guides_exactly_on_schedule() {
     let g = started.guidance.unwrap();
     assert_eq!((g.attention_freq.as_str(), g.action_step, g.layer), ("3", 6, 5));
     assert_eq!(g.cameras, vec!["agentview"]);
+    assert_eq!((g.attention_map.as_str(), g.per_head), ("raw", false));
+    assert_eq!(
+        (g.tool_axis.as_slice(), g.background.as_slice()),
+        (&[0.0, 0.0, 1.0][..], &ata_guidance::DEFAULT_BACKGROUND.map(u32::from)[..])
+    );
     let id = started.episode_id;
     let mut sent = Vec::new();
     let mut replies = Vec::new();
@@ -94,10 +99,22 @@ async fn unary_episode_guides_exactly_on_schedule() {
         let k = i as usize;
         check_step(&mock, &received[k], &sent[k], &replies[k], i, i % 3 == 0, i == 6);
         assert_eq!(received[k].context.episode_id, id);
+        let (attention, action) = (pb::Strategy::Attention as i32, pb::Strategy::Action as i32);
+        let want: Vec<i32> = [(i % 3 == 0, attention), (i == 6, action)]
+            .into_iter()
+            .filter_map(|(on, s)| on.then_some(s))
+            .collect();
+        assert_eq!(replies[k].guidance.as_ref().unwrap().scheduled, want, "step {i}");
     }
     let end = h.client.end_episode(pb::EndEpisodeRequest { episode_id: id.clone() }).await.unwrap();
     let s = end.into_inner().summary.unwrap();
     assert_eq!((s.steps, s.guided_steps, s.attention_steps, s.action_steps), (8, 3, 3, 1));
+    let per_strategy: Vec<(i32, u64)> =
+        s.strategy_steps.iter().map(|x| (x.strategy, x.steps)).collect();
+    assert_eq!(
+        per_strategy,
+        vec![(pb::Strategy::Attention as i32, 3), (pb::Strategy::Action as i32, 1)]
+    );
     assert_eq!((s.fail_open, s.errors), (0, 0));
     let again = h.client.end_episode(pb::EndEpisodeRequest { episode_id: id }).await.unwrap_err();
     assert_eq!(again.code(), tonic::Code::NotFound);
@@ -372,6 +389,8 @@ async fn peak_attention_map_is_what_reaches_the_policy() {
     let reply = h.client.act(r).await.unwrap().into_inner();
     let strategies = reply.guidance.unwrap().strategies;
     assert_eq!(strategies.len(), 1);
+    let d = h.client.describe(pb::DescribeRequest {}).await.unwrap().into_inner();
+    assert_eq!(d.default_guidance.unwrap().attention_map, "peak:1.5");
     assert_eq!(strategies[0].outcome, pb::Outcome::Applied as i32);
     let obs = decode(&sent);
     let map = ata_guidance::AttentionMap::Peaks { count: 1, sigma: 1.5 };

@@ -1,5 +1,6 @@
 //! The middleware's life: a remote backend killed mid-episode and restarted, health flips,
-//! graceful shutdown that drains in-flight calls, metrics and reflection.
+//! graceful shutdown that drains in-flight calls, metrics and reflection, guidance that does
+//! not fit the backend refused at start-up.
 // Helpers outside `#[test]` functions assert with unwrap too.
 #![allow(clippy::unwrap_used)]
 
@@ -188,4 +189,24 @@ async fn metrics_and_reflection() {
         assert!(names.contains(&want), "{want} not in {names:?}");
     }
     h.server.stop().await.unwrap();
+}
+
+/// `ata serve` whose guidance does not fit the backend it reaches refuses to start, naming the
+/// setting, the backend's range and the flags that fix it; one that fits starts.
+#[test]
+fn guidance_that_does_not_fit_the_backend_fails_at_start_up() {
+    let serve = env!("CARGO_BIN_EXE_ata-test-serve");
+    let out = std::process::Command::new(serve)
+        .args(["--backend", "mock", "--listen", "127.0.0.1:0", "--metrics-listen", "off"])
+        .args(["--preset", "none", "--attention-freq", "1", "--layer", "99"])
+        .env("ATA_LOG", "error")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "started: {stderr}");
+    assert!(out.stdout.is_empty(), "printed an address: {}", String::from_utf8_lossy(&out.stdout));
+    for needle in ["does not fit the backend", "guidance.layer", "layer 99 out of range", "--layer"]
+    {
+        assert!(stderr.contains(needle), "{needle:?} not in {stderr}");
+    }
 }

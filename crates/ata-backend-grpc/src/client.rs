@@ -83,11 +83,11 @@ impl std::fmt::Debug for BackendTls {
     }
 }
 
-use crate::convert::{
+use crate::{DEFAULT_MAX_MESSAGE_BYTES, HTTP2_MAX_FRAME, HTTP2_WINDOW, status_to_error};
+use ata_proto::convert::{
     attention_from_proto, attention_request_to_proto, info_from_proto, predict_request_to_proto,
     predict_response_from_proto,
 };
-use crate::{DEFAULT_MAX_MESSAGE_BYTES, HTTP2_MAX_FRAME, HTTP2_WINDOW, status_to_error};
 
 /// Deadlines and retry policy of a [`GrpcBackend`].
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -8,18 +8,19 @@
 //! - [`BackendService`] / [`serve_backend`] (TCP) / `serve_backend_unix` (Unix-domain
 //!   socket): serves any `Backend` as `ata.v1.PolicyBackend` (how the mock runs as a
 //!   standalone process).
-//! - [`convert`]: wire ↔ domain conversions and input validation shared with the middleware.
+//!
+//! The wire ↔ domain conversions it uses live in `ata_proto::convert`, shared with the
+//! middleware.
 
 mod client;
-pub mod convert;
 pub mod deadline;
 pub mod listen;
 pub mod net;
 mod server;
 mod status;
 
+pub use ata_proto::convert::DecodeLimits;
 pub use client::{BackendTls, GrpcBackend, GrpcBackendOptions, call_with_retries};
-pub use convert::DecodeLimits;
 #[cfg(unix)]
 pub use server::serve_backend_unix;
 pub use server::{BackendService, policy_backend_server, serve_backend};

@@ -8,11 +8,11 @@ use pb::policy_backend_server::{PolicyBackend, PolicyBackendServer};
 use tokio::net::TcpListener;
 use tonic::{Request, Response, Status};
 
-use crate::convert::{
+use crate::{DEFAULT_MAX_MESSAGE_BYTES, deadline, error_to_status, server_builder};
+use ata_proto::convert::{
     DecodeLimits, actions_to_proto, attention_to_proto, context_from_proto, info_to_proto,
     observation_from_proto,
 };
-use crate::{DEFAULT_MAX_MESSAGE_BYTES, deadline, error_to_status, server_builder};
 
 /// Serves any [`Backend`] as `ata.v1.PolicyBackend`. Incoming observations are validated like
 /// the middleware's (JPEG/PNG accepted too).

@@ -8,12 +8,12 @@ use ata_backend_core::{
     ActionChunk, AttentionRequest, Backend, BackendError, BackendInfo, CameraAttention,
     PredictRequest,
 };
-use ata_backend_grpc::convert::{
+use ata_backend_grpc::{GrpcBackendOptions, call_with_retries, status_to_error};
+use ata_proto::codec::WireLimits;
+use ata_proto::convert::{
     attention_from_proto, attention_request_to_proto, info_from_proto, predict_request_to_proto,
     predict_response_from_proto,
 };
-use ata_backend_grpc::{GrpcBackendOptions, call_with_retries, status_to_error};
-use ata_proto::codec::WireLimits;
 use ata_proto::v1 as pb;
 use bytes::Bytes;
 use prost::Message;

@@ -146,7 +146,7 @@ fn middleware_share(rt: &tokio::runtime::Runtime, model: &std::path::Path, iters
     };
     let obs = observation(direct.contract());
     let request = pb::ActRequest {
-        observation: Some(ata_backend_grpc::convert::observation_to_proto(&obs)),
+        observation: Some(ata_proto::convert::observation_to_proto(&obs)),
         step: Some(1),
         ..Default::default()
     };

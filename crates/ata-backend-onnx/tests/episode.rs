@@ -12,11 +12,11 @@ use ata_backend_core::{
     AttentionRequest, Backend, CallContext, Observation, PredictRequest, RgbImage,
 };
 use ata_backend_grpc::DecodeLimits;
-use ata_backend_grpc::convert::observation_from_proto;
 use ata_backend_onnx::{OnnxBackend, OnnxOptions};
 use ata_guidance::{
     ActionCone, DEFAULT_BACKGROUND, MaskOutcome, action_mask, attention_mask, blend,
 };
+use ata_proto::convert::observation_from_proto;
 use ata_proto::v1 as pb;
 use ata_server::Config;
 use bytes::Bytes;

@@ -33,4 +33,6 @@ pub use error::{GuidanceError, NotApplicable};
 pub use frame::{GuideOutcome, Mask, MaskOutcome, RgbFrame};
 pub use kernel_path::KernelPath;
 pub use pose::{EefPose, Orientation};
-pub use schedule::{AttentionFrequency, BlurSchedule, PRESETS, Preset, Schedule, StepPlan, preset};
+pub use schedule::{
+    AttentionFrequency, BlurSchedule, PRESETS, Preset, Schedule, StepPlan, Strategy, preset,
+};

@@ -71,22 +71,72 @@ pub struct Schedule {
     pub blur: BlurSchedule,
 }
 
-/// What to do at one step. When several fire, apply attention, then action (on the
-/// attention-guided frame), then blur.
+/// A guidance strategy. [`Strategy::ALL`] is the order the strategies apply in on one step:
+/// attention, then action (on the attention-guided frame), then blur.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Strategy {
+    /// The attention-guided mask (the policy's own attention at the probed layer).
+    Attention,
+    /// The action-guided cone mask.
+    Action,
+    /// The 9×9 Gaussian blur ablation.
+    Blur,
+}
+
+impl Strategy {
+    /// Every strategy, in the order they apply.
+    pub const ALL: [Strategy; 3] = [Strategy::Attention, Strategy::Action, Strategy::Blur];
+
+    /// Its name on the wire, in metrics and logs (`attention`, `action`, `blur`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Attention => "attention",
+            Self::Action => "action",
+            Self::Blur => "blur",
+        }
+    }
+
+    fn bit(self) -> u8 {
+        1 << self as u8
+    }
+}
+
+impl std::fmt::Display for Strategy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// What to do at one step: the set of strategies that fire, applied in [`Strategy::ALL`]
+/// order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct StepPlan {
-    /// Probe attention and apply the attention mask.
-    pub attention: bool,
-    /// Apply the action mask.
-    pub action: bool,
-    /// Apply the 9×9 Gaussian blur.
-    pub blur: bool,
+    fired: u8,
 }
 
 impl StepPlan {
+    /// Nothing fires.
+    pub const NONE: StepPlan = StepPlan { fired: 0 };
+
+    /// This plan with `strategy` firing when `on`.
+    #[must_use]
+    pub fn with(self, strategy: Strategy, on: bool) -> Self {
+        if on { Self { fired: self.fired | strategy.bit() } } else { self }
+    }
+
+    /// Whether `strategy` fires.
+    pub fn fires(&self, strategy: Strategy) -> bool {
+        self.fired & strategy.bit() != 0
+    }
+
+    /// The strategies that fire, in the order they apply.
+    pub fn strategies(self) -> impl Iterator<Item = Strategy> {
+        Strategy::ALL.into_iter().filter(move |s| self.fires(*s))
+    }
+
     /// Whether the frame is changed at all.
     pub fn any(&self) -> bool {
-        self.attention || self.action || self.blur
+        self.fired != 0
     }
 }
 
@@ -108,11 +158,10 @@ impl Schedule {
                 step > 0 && random_blur_fires(seed, step, probability)
             }
         };
-        StepPlan {
-            attention: self.attention.fires(step),
-            action: self.action_step == Some(step),
-            blur,
-        }
+        StepPlan::NONE
+            .with(Strategy::Attention, self.attention.fires(step))
+            .with(Strategy::Action, self.action_step == Some(step))
+            .with(Strategy::Blur, blur)
     }
 }
 
@@ -203,13 +252,14 @@ mod tests {
     #[test]
     fn algorithm_1_schedule() {
         let s = preset("openvla-libero-spatial").unwrap().schedule;
-        let attention: Vec<u64> = (0..301).filter(|&i| s.plan(i).attention).collect();
+        let attention: Vec<u64> =
+            (0..301).filter(|&i| s.plan(i).fires(Strategy::Attention)).collect();
         assert_eq!(attention, vec![0, 100, 200, 300]);
-        let action: Vec<u64> = (0..301).filter(|&i| s.plan(i).action).collect();
+        let action: Vec<u64> = (0..301).filter(|&i| s.plan(i).fires(Strategy::Action)).collect();
         assert_eq!(action, vec![50]);
         let once = preset("pi0fast-libero-long").unwrap().schedule;
-        assert_eq!((0..50).filter(|&i| once.plan(i).attention).count(), 1);
-        assert!(once.plan(2).action && !once.plan(3).action);
+        assert_eq!((0..50).filter(|&i| once.plan(i).fires(Strategy::Attention)).count(), 1);
+        assert!(once.plan(2).fires(Strategy::Action) && !once.plan(3).fires(Strategy::Action));
         assert!(!Schedule::BASELINE.plan(0).any());
     }
 
@@ -225,15 +275,15 @@ mod tests {
     #[test]
     fn blur_ablations() {
         let blur = Schedule { blur: BlurSchedule::FirstFrame, ..Schedule::BASELINE };
-        assert!(blur.plan(0).blur && !blur.plan(1).blur);
+        assert!(blur.plan(0).fires(Strategy::Blur) && !blur.plan(1).fires(Strategy::Blur));
         let random = Schedule {
             blur: BlurSchedule::Random { probability: 0.25, seed: 7 },
             ..Schedule::BASELINE
         };
-        let fired: Vec<u64> = (0..400).filter(|&i| random.plan(i).blur).collect();
+        let fired: Vec<u64> = (0..400).filter(|&i| random.plan(i).fires(Strategy::Blur)).collect();
         assert!(!fired.contains(&0));
         assert!((60..140).contains(&fired.len()), "{}", fired.len());
-        let again: Vec<u64> = (0..400).filter(|&i| random.plan(i).blur).collect();
+        let again: Vec<u64> = (0..400).filter(|&i| random.plan(i).fires(Strategy::Blur)).collect();
         assert_eq!(fired, again, "deterministic for a seed");
     }
 }

@@ -1,6 +1,11 @@
-//! Generated gRPC code for the `ata.v1` protocol, and its encoded file descriptor set.
+//! The `ata.v1` protocol: generated gRPC code, its file descriptor set, and the one place its
+//! messages convert to and from the domain types (both directions, for the middleware and the
+//! backends alike).
 
 pub mod codec;
+pub mod convert;
+
+pub use convert::DecodeLimits;
 
 /// The `ata.v1` package: the controller-facing `AtaService`, the backend-facing
 /// `PolicyBackend` and their messages.

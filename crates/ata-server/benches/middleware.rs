@@ -327,7 +327,7 @@ fn latency(samples: usize, threads: usize, block: usize) {
         // The proxy's own client (GrpcBackend), called from this thread: separates what the
         // client library costs from what running inside the server costs.
         let via_client = tcp_backend();
-        let domain_obs = ata_backend_grpc::convert::observation_from_proto(
+        let domain_obs = ata_proto::convert::observation_from_proto(
             observation(data.clone()),
             &DecodeLimits::default(),
         )

@@ -1,21 +1,22 @@
-//! Shared server state: the backend's description, the default guidance, sessions, health.
+//! The server's state and its operations in domain types, shared by every transport: the
+//! backend's description, the default guidance, episodes, health.
 
 use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
 
 use ata_backend_core::{BackendError, BackendInfo, CallContext};
-use ata_backend_grpc::convert::info_to_proto;
-use ata_proto::v1 as pb;
 use tokio::sync::watch;
 use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
 use crate::config::Config;
 use crate::error::ServeError;
-use crate::guidance::{Fixed, Guidance, Overrides};
 use crate::metrics::Metrics;
-use crate::pipeline::{Pipeline, StepOutput};
-use crate::session::{Session, SessionStore};
+use crate::pipeline::{ObservationSource, Pipeline};
+use crate::report::StepOutput;
+use crate::session::{Session, SessionStore, Summary};
+use crate::settings::{Fixed, Guidance, Overrides};
+use crate::shutdown::shutting_down;
 
 #[derive(Clone)]
 struct BackendState {
@@ -23,7 +24,7 @@ struct BackendState {
     default: Result<Arc<Guidance>, String>,
 }
 
-/// Everything the gRPC handlers share.
+/// Everything the transports share.
 pub struct App {
     pub(crate) config: Config,
     pub(crate) pipeline: Pipeline,
@@ -87,6 +88,13 @@ impl App {
                 "the configured guidance does not fit the backend: {m}"
             ))),
         }
+    }
+
+    /// Why the configured guidance does not fit the backend, once it has described itself.
+    pub(crate) fn guidance_misfit(&self) -> Option<String> {
+        let state = self.state()?;
+        let m = state.default.err()?;
+        Some(format!("the configured guidance does not fit the backend {:?}: {m}", state.info.name))
     }
 
     async fn set_health(&self, status: ServingStatus) {
@@ -167,7 +175,7 @@ impl App {
         health.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         loop {
             tokio::select! {
-                _ = crate::run::shutting_down(&mut shutdown) => break,
+                _ = shutting_down(&mut shutdown) => break,
                 _ = health.tick() => { self.refresh_backend().await; }
                 _ = evict.tick() => {
                     let n = self.sessions.evict_idle(Instant::now());
@@ -182,40 +190,35 @@ impl App {
         self.set_health(ServingStatus::NotServing).await;
     }
 
-    /// `Describe`.
-    pub(crate) fn describe(&self) -> Result<pb::DescribeResponse, ServeError> {
-        let (info, default) = self.current()?;
-        Ok(pb::DescribeResponse {
-            backend: Some(info_to_proto(&info)),
-            default_guidance: Some(default.to_proto()),
-            limits: Some(pb::Limits {
-                max_pixels: self.config.max_pixels,
-                max_episodes: self.config.max_episodes,
-                episode_idle_ttl_s: self.config.episode_idle_ttl_s,
-                max_message_bytes: self.config.max_message_bytes as u64,
-            }),
-            server_version: env!("CARGO_PKG_VERSION").to_string(),
-        })
+    /// What `Describe` answers: the backend, the default guidance and the server's limits.
+    pub(crate) fn describe(&self) -> Result<Description, ServeError> {
+        let (info, guidance) = self.current()?;
+        let c = &self.config;
+        let limits = ServerLimits {
+            max_pixels: c.max_pixels,
+            max_episodes: c.max_episodes,
+            episode_idle_ttl_s: c.episode_idle_ttl_s,
+            max_message_bytes: c.max_message_bytes as u64,
+        };
+        Ok(Description { info, guidance, limits })
     }
 
-    /// `StartEpisode`.
+    /// Opens an episode with the default guidance and `overrides` (errors name
+    /// `overrides.<field>`).
     pub(crate) fn start_episode(
         &self,
-        r: &pb::StartEpisodeRequest,
+        overrides: Option<&Overrides>,
     ) -> Result<Arc<Session>, ServeError> {
         let (info, default) = self.current()?;
-        let guidance = with_overrides(default, r.overrides.as_ref(), &info)?;
+        let guidance = with_overrides(default, overrides, &info)?;
         let session = self.sessions.start(guidance)?;
         self.metrics.episodes_open.set(self.sessions.len() as i64);
         tracing::info!(episode = %session.id, "episode started");
         Ok(session)
     }
 
-    /// `EndEpisode`.
-    pub(crate) fn end_episode(
-        &self,
-        episode_id: &str,
-    ) -> Result<pb::EndEpisodeResponse, ServeError> {
+    /// Closes an episode; its totals.
+    pub(crate) fn end_episode(&self, episode_id: &str) -> Result<Summary, ServeError> {
         let session = self.sessions.end(episode_id)?;
         if let Some(view) = self.pipeline.live_view() {
             view.remove(episode_id);
@@ -223,47 +226,44 @@ impl App {
         self.metrics.episodes_open.set(self.sessions.len() as i64);
         let summary = session.summary();
         tracing::info!(episode = %episode_id, steps = summary.steps, guided = summary.guided_steps, "episode ended");
-        Ok(pb::EndEpisodeResponse { summary: Some(summary.to_proto(episode_id)) })
+        Ok(summary)
     }
 
-    /// `Act`: in `session` when given (streams), else by `r.episode_id` or stateless.
+    /// One step: in the episode `call.episode` names, or stateless.
     pub(crate) async fn act(
         &self,
-        r: pb::ActRequest,
-        session: Option<&Arc<Session>>,
-    ) -> Result<pb::ActResponse, ServeError> {
-        let observation =
-            r.observation.ok_or_else(|| ServeError::invalid("observation", "is required"))?;
+        call: ActCall<'_, impl ObservationSource>,
+    ) -> Result<StepOutput, ServeError> {
         let (info, default) = self.current()?;
         let found;
-        let session = match session {
-            Some(s) => Some(s),
-            None if r.episode_id.is_empty() => None,
-            None => {
-                found = self.sessions.get(&r.episode_id)?;
+        let session = match call.episode {
+            Episode::Open(s) => Some(s),
+            Episode::Stateless => None,
+            Episode::Id(id) => {
+                found = self.sessions.get(id)?;
                 Some(&found)
             }
         };
         let result = match session {
             None => {
-                let step = r.step.ok_or_else(|| {
+                let step = call.step.ok_or_else(|| {
                     ServeError::invalid("step", "is required in stateless mode (empty episode_id)")
                 })?;
-                let guidance = with_overrides(default, r.overrides.as_ref(), &info)?;
+                let guidance = with_overrides(default, call.overrides.as_ref(), &info)?;
                 let context = CallContext { episode_id: String::new(), step };
-                self.pipeline.run(&info, &guidance, context, observation).await
+                self.pipeline.run(&info, &guidance, context, call.observation).await
             }
             Some(s) => {
-                if r.overrides.is_some() {
+                if call.overrides.is_some() {
                     return Err(ServeError::invalid(
                         "overrides",
                         "only allowed in stateless mode; set them in StartEpisode",
                     ));
                 }
                 // Dropped unfinished if this future is cancelled: the step is given back.
-                let claim = s.begin_step(r.step);
+                let claim = s.begin_step(call.step);
                 let context = CallContext { episode_id: s.id.clone(), step: claim.step() };
-                let result = self.pipeline.run(&info, &s.guidance, context, observation).await;
+                let result = self.pipeline.run(&info, &s.guidance, context, call.observation).await;
                 claim.finish(result.as_ref().map(|o| &o.report).map_err(|_| ()));
                 result
             }
@@ -271,30 +271,72 @@ impl App {
         if let Err(ServeError::Backend(BackendError::Unavailable(_))) = &result {
             self.backend_failed().await;
         }
-        let StepOutput { actions, report } = result?;
-        Ok(pb::ActResponse {
-            actions: Some(ata_backend_grpc::convert::actions_to_proto(&actions)),
-            guidance: Some(report.to_proto()),
-            episode_id: session.map(|s| s.id.clone()).unwrap_or_default(),
-        })
+        result
     }
+}
+
+/// Which episode a step belongs to.
+#[derive(Clone, Copy)]
+pub(crate) enum Episode<'a> {
+    /// No episode: the call gives its step (and may give overrides).
+    Stateless,
+    /// The open episode with this id.
+    Id(&'a str),
+    /// An episode the transport holds open (a stream, a websocket connection).
+    Open(&'a Arc<Session>),
+}
+
+impl Episode<'_> {
+    /// `Id(id)`, or `Stateless` for an empty id.
+    pub(crate) fn by_id(id: &str) -> Episode<'_> {
+        if id.is_empty() { Episode::Stateless } else { Episode::Id(id) }
+    }
+}
+
+/// One step as a transport received it.
+pub(crate) struct ActCall<'a, O> {
+    /// Its episode.
+    pub episode: Episode<'a>,
+    /// The controller's step index, when it gives one.
+    pub step: Option<u64>,
+    /// Per-call overrides (stateless calls only).
+    pub overrides: Option<Overrides>,
+    /// The observation, decoded when the step runs.
+    pub observation: O,
+}
+
+/// What `Describe` answers.
+pub(crate) struct Description {
+    /// The backend's description.
+    pub info: Arc<BackendInfo>,
+    /// The default guidance.
+    pub guidance: Arc<Guidance>,
+    /// The server's limits.
+    pub limits: ServerLimits,
+}
+
+/// Limits a controller can plan around.
+pub(crate) struct ServerLimits {
+    /// Largest `width * height` per frame.
+    pub max_pixels: u64,
+    /// Most episodes open at once.
+    pub max_episodes: u32,
+    /// Idle episodes close after this many seconds.
+    pub episode_idle_ttl_s: u64,
+    /// Largest request message, bytes.
+    pub max_message_bytes: u64,
 }
 
 /// The default guidance with a request's overrides applied (errors name `overrides.<field>`).
 fn with_overrides(
     default: Arc<Guidance>,
-    overrides: Option<&pb::GuidanceOverrides>,
+    overrides: Option<&Overrides>,
     info: &BackendInfo,
 ) -> Result<Arc<Guidance>, ServeError> {
     match overrides {
-        Some(o) => Ok(Arc::new(
-            default
-                .with(
-                    &Overrides::try_from(o).map_err(|e| ServeError::from_field(e, "overrides"))?,
-                    info,
-                )
-                .map_err(|e| ServeError::from_field(e, "overrides"))?,
-        )),
+        Some(o) => {
+            Ok(Arc::new(default.with(o, info).map_err(|e| ServeError::from_field(e, "overrides"))?))
+        }
         None => Ok(default),
     }
 }

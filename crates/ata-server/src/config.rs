@@ -8,7 +8,7 @@ use ata_guidance::{ActionCone, AttentionFrequency, AttentionMap, preset};
 use serde::{Deserialize, Serialize};
 
 pub use crate::backend_spec::BackendSpec;
-use crate::guidance::{FailMode, Fixed, Overrides};
+use crate::settings::{FailMode, Fixed, Overrides};
 
 /// Log output format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -52,7 +52,7 @@ pub struct GuidanceSection {
     /// The map the attention mask is built from: `raw` (the paper's), `peak[:SIGMA]` (a
     /// Gaussian of SIGMA patches, default 1, on the attention's peak) or `peaks:K[:SIGMA]`
     /// (Gaussians on its K highest peaks).
-    #[serde(with = "crate::guidance::attention_map_text")]
+    #[serde(with = "crate::settings::attention_map_text")]
     pub attention_map: AttentionMap,
     /// Blur ablation: `never`, `first`, `random:P:SEED`.
     pub blur: String,
@@ -239,7 +239,7 @@ impl Default for Config {
             episode_idle_ttl_s: 600,
             max_pixels: 4096 * 4096,
             max_message_bytes: ata_backend_grpc::DEFAULT_MAX_MESSAGE_BYTES,
-            max_cameras: ata_backend_grpc::convert::DEFAULT_MAX_CAMERAS,
+            max_cameras: ata_proto::convert::DEFAULT_MAX_CAMERAS,
             max_in_flight: 256,
             worker_threads: None,
             cpu_wakeup_latency_us: None,
@@ -271,7 +271,9 @@ pub struct ServeArgs {
     /// TOML configuration file (see `--print-config` for every key and its default).
     #[arg(long, env = "ATA_CONFIG")]
     pub config: Option<PathBuf>,
-    /// gRPC listen address.
+    /// gRPC listen address; port 0 picks a free port. Once bound, `ata serve` prints
+    /// `listening on ADDR` (then `metrics on URL`, `openpi websocket on URL`, `live view on
+    /// URL` for those enabled) on stdout, one line each.
     #[arg(long, env = "ATA_LISTEN")]
     pub listen: Option<SocketAddr>,
     /// Prometheus /metrics listen address (`off` disables).
@@ -583,6 +585,8 @@ impl Config {
             alpha_deg: Some(g.alpha_deg),
             z_depth: Some(g.z_depth),
             blur: Some(g.blur.clone()),
+            // The server's background is a fixed setting (`Fixed::background`).
+            background: None,
         }
     }
 }

@@ -9,18 +9,20 @@ mod backend_spec;
 pub mod config;
 pub mod cpu_latency;
 pub mod error;
-pub mod guidance;
 pub mod live_view;
 pub mod metrics;
-mod openpi;
 pub mod pipeline;
+pub mod report;
 mod run;
-mod service;
 pub mod session;
+pub mod settings;
+mod shutdown;
+mod transport;
 
 pub use config::{Config, ServeArgs};
 pub use error::ServeError;
 pub use run::{
     MockBackendArgs, RunningServer, backend_from_config, init_tracing, mock_backend, serve,
-    server_runtime, shutdown_signal, start,
+    server_runtime, start,
 };
+pub use shutdown::shutdown_signal;

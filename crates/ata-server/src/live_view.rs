@@ -1,5 +1,6 @@
-//! The live view: an HTTP page showing, for each open episode, the latest frame, the latest
-//! attention and action masks, the latest guided frame, the step and the guidance counters.
+//! The live view's store: for each open episode, the latest frame, the latest attention and
+//! action masks, the latest guided frame, the step, the instruction and the guidance counters
+//! (served over HTTP by `transport::live_view_http`).
 //!
 //! Off by default (`view_listen = "off"`): then the pipeline keeps nothing. When on, each
 //! successful step records its step and report; the pixels (the frame received, the frame the
@@ -8,36 +9,17 @@
 //! buffers are freed as without the view. PNG encoding happens only when the page asks for an
 //! image. At most [`MAX_EPISODES`] episodes are kept (the least recently updated is dropped),
 //! so memory stays bounded (a few 100 kB per camera).
-//!
-//! Endpoints: `GET /` (the page, HTML + JS embedded, no external resources),
-//! `GET /api/episodes` (JSON), `GET /api/episodes/{id}/{camera}/{frame|attention|action|guided}.png`.
-//! `{id}` is the episode's [view id](LiveView::view_id), never its episode id. With a bearer
-//! token configured, every endpoint needs it (`Authorization: Bearer`, or Basic with the
-//! token as password: a browser asks for it).
+//! Episodes appear under their [view id](LiveView::view_id), never their episode id.
 
 use std::collections::{BTreeMap, HashMap};
-use std::convert::Infallible;
-use std::net::SocketAddr;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use ata_backend_core::RgbImage;
 use ata_guidance::{Mask, StepPlan};
-use bytes::Bytes;
-use http_body_util::Full;
-use hyper::service::service_fn;
-use hyper::{Request, Response, StatusCode};
-use hyper_util::rt::TokioIo;
 use serde_json::{Value, json};
-use tokio::net::TcpListener;
-use tokio::sync::watch;
 
-use ata_backend_grpc::listen::{Acceptor, ListenLimits, http1};
-
-use crate::app::App;
-use crate::auth::BearerAuth;
-use crate::pipeline::{StepReport, Strategy};
+use crate::report::{StepReport, Strategy};
 
 /// Most episodes whose snapshot is kept.
 pub const MAX_EPISODES: usize = 32;
@@ -48,8 +30,6 @@ pub const CAPTURE_INTERVAL: Duration = Duration::from_millis(100);
 
 /// With [`MAX_EPISODES`] kept, a new episode takes the place of one not updated for this long.
 pub const STALE_AFTER: Duration = Duration::from_secs(5);
-
-const PAGE: &str = include_str!("live_view.html");
 
 /// One guided camera of one step, as the pipeline hands it over.
 pub struct CameraCapture {
@@ -128,8 +108,20 @@ fn due(at: Option<Instant>, now: Instant) -> bool {
     at.is_none_or(|t| now.saturating_duration_since(t) >= CAPTURE_INTERVAL)
 }
 
+/// The longest instruction kept per episode, bytes (longer ones are cut at a character).
+const MAX_INSTRUCTION_BYTES: usize = 256;
+
+fn prefix(s: &str, max: usize) -> &str {
+    let mut end = s.len().min(max);
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    &s[..end]
+}
+
 struct Snapshot {
     step: u64,
+    instruction: String,
     seq: u64,
     updated: Instant,
     report: Value,
@@ -154,15 +146,16 @@ fn report_json(report: &StepReport) -> Value {
         .strategies
         .iter()
         .map(|s| {
-            json!({"strategy": s.strategy.label(), "camera": s.camera,
+            json!({"strategy": s.strategy.name(), "camera": s.camera,
                    "outcome": s.outcome.label(), "reason": s.reason})
         })
         .collect();
     json!({
         "step": report.step,
-        "attention_scheduled": report.plan.attention,
-        "action_scheduled": report.plan.action,
-        "blur_scheduled": report.plan.blur,
+        "scheduled": report.plan.strategies().map(Strategy::name).collect::<Vec<_>>(),
+        "attention_scheduled": report.plan.fires(Strategy::Attention),
+        "action_scheduled": report.plan.fires(Strategy::Action),
+        "blur_scheduled": report.plan.fires(Strategy::Blur),
         "layer": report.layer,
         "strategies": strategies,
         "total_us": report.timings.total.as_micros() as u64,
@@ -200,7 +193,13 @@ impl LiveView {
     /// one of its kind is older than that, so rare ones are never missed). With
     /// [`MAX_EPISODES`] kept, a new episode replaces one idle for [`STALE_AFTER`], else it is
     /// not shown.
-    pub fn record(&self, episode_id: &str, report: &StepReport, captures: Vec<CameraCapture>) {
+    pub fn record(
+        &self,
+        episode_id: &str,
+        instruction: &str,
+        report: &StepReport,
+        captures: Vec<CameraCapture>,
+    ) {
         if episode_id.is_empty() {
             return;
         }
@@ -223,6 +222,7 @@ impl LiveView {
             }
             let snap = Snapshot {
                 step,
+                instruction: String::new(),
                 seq: 0,
                 updated: now,
                 report: Value::Null,
@@ -233,6 +233,10 @@ impl LiveView {
         }
         let Some(snap) = map.get_mut(episode_id) else { return };
         snap.step = step;
+        let instruction = prefix(instruction, MAX_INSTRUCTION_BYTES);
+        if snap.instruction != instruction {
+            snap.instruction = instruction.to_string();
+        }
         snap.seq += 1;
         snap.updated = now;
         if due(snap.report_at, now) {
@@ -283,12 +287,12 @@ impl LiveView {
         if snap.cameras.is_empty() {
             return true;
         }
-        let guided = plan.attention || plan.action || plan.blur;
+        let guided = plan.any();
         snap.cameras.values().any(|c| {
             due(c.frame_at, now)
                 || (guided && due(c.guided_at, now))
-                || (plan.attention && due(c.attention_at, now))
-                || (plan.action && due(c.action_at, now))
+                || (plan.fires(Strategy::Attention) && due(c.attention_at, now))
+                || (plan.fires(Strategy::Action) && due(c.action_at, now))
         })
     }
 
@@ -337,6 +341,7 @@ impl LiveView {
                 json!({
                     "id": view_id,
                     "step": s.step,
+                    "instruction": s.instruction,
                     "seq": s.seq,
                     "age_ms": s.updated.elapsed().as_millis() as u64,
                     "counters": summary(id),
@@ -382,137 +387,10 @@ fn encode_png(w: u32, h: u32, data: &[u8], color: image::ExtendedColorType) -> O
     Some(out)
 }
 
-fn response(status: StatusCode, content_type: &'static str, body: Bytes) -> Response<Full<Bytes>> {
-    let mut r = Response::new(Full::new(body));
-    *r.status_mut() = status;
-    let h = r.headers_mut();
-    h.insert(hyper::header::CONTENT_TYPE, hyper::header::HeaderValue::from_static(content_type));
-    h.insert(hyper::header::CACHE_CONTROL, hyper::header::HeaderValue::from_static("no-store"));
-    r
-}
-
-fn not_found(what: &'static str) -> Response<Full<Bytes>> {
-    response(
-        StatusCode::NOT_FOUND,
-        "text/plain; charset=utf-8",
-        Bytes::from_static(what.as_bytes()),
-    )
-}
-
-fn counters(app: &App, id: &str) -> Option<Value> {
-    let s = app.sessions.get(id).ok()?.summary();
-    Some(json!({
-        "steps": s.steps, "guided_steps": s.guided_steps, "attention_steps": s.attention_steps,
-        "action_steps": s.action_steps, "fail_open": s.fail_open, "errors": s.errors,
-    }))
-}
-
-async fn handle(
-    app: Arc<App>,
-    view: Arc<LiveView>,
-    auth: BearerAuth,
-    req: Request<hyper::body::Incoming>,
-) -> Result<Response<Full<Bytes>>, Infallible> {
-    if let Err(e) = auth.check_http(req.headers().get(hyper::header::AUTHORIZATION)) {
-        app.metrics.request("live_view", e.code());
-        return Ok(crate::metrics::unauthorized("ata live view"));
-    }
-    if req.method() != hyper::Method::GET {
-        return Ok(response(
-            StatusCode::METHOD_NOT_ALLOWED,
-            "text/plain; charset=utf-8",
-            Bytes::from_static(b"only GET\n"),
-        ));
-    }
-    let path = req.uri().path();
-    Ok(match path {
-        "/" | "/index.html" => response(
-            StatusCode::OK,
-            "text/html; charset=utf-8",
-            Bytes::from_static(PAGE.as_bytes()),
-        ),
-        "/api/episodes" => {
-            let mut body = view.json(|id| counters(&app, id));
-            if let Ok((info, guidance)) = app.current() {
-                body["backend"] = json!(info.name);
-                body["guidance"] = json!(format!("{:?}", guidance.schedule));
-                body["guided_cameras"] = json!(guidance.cameras);
-            }
-            let text = serde_json::to_vec(&body).unwrap_or_default();
-            response(StatusCode::OK, "application/json", Bytes::from(text))
-        }
-        p if p.starts_with("/api/episodes/") && p.ends_with(".png") => {
-            let rest = &p["/api/episodes/".len()..p.len() - ".png".len()];
-            let parts: Vec<&str> = rest.split('/').collect();
-            match parts.as_slice() {
-                [id, camera, kind] => {
-                    // Encoding a large frame takes a few milliseconds: off the async workers.
-                    let (id, camera, kind) = (id.to_string(), camera.to_string(), kind.to_string());
-                    let v = Arc::clone(&view);
-                    let png = tokio::task::spawn_blocking(move || v.png(&id, &camera, &kind))
-                        .await
-                        .ok()
-                        .flatten();
-                    match png {
-                        Some(png) => response(StatusCode::OK, "image/png", Bytes::from(png)),
-                        None => not_found("no such image (yet)\n"),
-                    }
-                }
-                _ => not_found(
-                    "use /api/episodes/{id}/{camera}/{frame|attention|action|guided}.png\n",
-                ),
-            }
-        }
-        _ => not_found("not found: try / or /api/episodes\n"),
-    })
-}
-
-/// Binds `view_listen` (when set) and serves the live view until shutdown. Returns the bound
-/// address.
-pub(crate) async fn start(
-    app: &Arc<App>,
-    auth: BearerAuth,
-    shutdown: watch::Receiver<bool>,
-) -> anyhow::Result<Option<SocketAddr>> {
-    let Some(addr) = app.config.view_addr()? else { return Ok(None) };
-    let Some(view) = app.pipeline.live_view().cloned() else {
-        anyhow::bail!("view_listen: the pipeline was built without a live view store");
-    };
-    if !addr.ip().is_loopback() && !auth.is_on() {
-        tracing::warn!(%addr, "the live view shows camera frames without authentication: keep it on loopback or set auth_token_file");
-    }
-    let listener =
-        TcpListener::bind(addr).await.with_context(|| format!("binding view_listen {addr}"))?;
-    let bound = listener.local_addr()?;
-    tracing::info!(addr = %bound, auth = auth.is_on(), "live view listening");
-    let app = Arc::clone(app);
-    let limits = ListenLimits::HTTP;
-    let mut acceptor = Acceptor::new(listener, "live_view", limits);
-    tokio::spawn(async move {
-        let mut stop = shutdown;
-        loop {
-            let (stream, _) = tokio::select! {
-                a = acceptor.accept() => a,
-                _ = crate::run::shutting_down(&mut stop) => return,
-            };
-            let (app, view, auth) = (Arc::clone(&app), Arc::clone(&view), auth.clone());
-            tokio::spawn(async move {
-                let service = service_fn(move |req| {
-                    handle(Arc::clone(&app), Arc::clone(&view), auth.clone(), req)
-                });
-                let _ = http1(limits.first_bytes_within)
-                    .serve_connection(TokioIo::new(stream), service)
-                    .await;
-            });
-        }
-    });
-    Ok(Some(bound))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pipeline::{Outcome, StrategyReport, Timings};
+    use crate::report::{Outcome, StrategyReport, Timings};
 
     fn report(step: u64) -> StepReport {
         StepReport {
@@ -540,6 +418,7 @@ mod tests {
         let mask = Mask::new(4, 2, vec![0.0, 0.5, 1.0, 1.0, 0.0, 0.0, 0.25, 1.0]).unwrap();
         view.record(
             "ep",
+            "pick up the bowl",
             &report(0),
             vec![CameraCapture {
                 camera: "front".into(),
@@ -551,6 +430,7 @@ mod tests {
         let plain = |step: u64, v: u8| {
             view.record(
                 "ep",
+                "pick up the bowl",
                 &report(step),
                 vec![CameraCapture {
                     camera: "front".into(),
@@ -601,15 +481,15 @@ mod tests {
         assert!(view.png(&ep, "front", "other").is_none());
         // Ended episodes are dropped; stateless calls are not kept.
         assert_eq!(view.json(|_| None)["episodes"].as_array().map(Vec::len), Some(0));
-        view.record("", &report(0), vec![]);
+        view.record("", "pick up the bowl", &report(0), vec![]);
         assert!(view.is_empty());
     }
 
     #[test]
     fn wants_pixels_only_when_a_capture_is_due() {
         let view = LiveView::new();
-        let attention = StepPlan { attention: true, ..StepPlan::default() };
-        let action = StepPlan { action: true, ..StepPlan::default() };
+        let attention = StepPlan::NONE.with(Strategy::Attention, true);
+        let action = StepPlan::NONE.with(Strategy::Action, true);
         assert!(view.wants("ep", &StepPlan::default()), "a new episode");
         assert!(!view.wants("", &attention), "stateless calls are not shown");
         let mask = Mask::ones(4, 2);
@@ -619,7 +499,12 @@ mod tests {
             seen: Some(image(2)),
             masks,
         };
-        view.record("ep", &report(0), vec![capture(vec![(Strategy::Attention, mask.clone())])]);
+        view.record(
+            "ep",
+            "pick up the bowl",
+            &report(0),
+            vec![capture(vec![(Strategy::Attention, mask.clone())])],
+        );
         assert!(!view.wants("ep", &StepPlan::default()), "frame captured just now");
         assert!(!view.wants("ep", &attention), "attention mask captured just now");
         assert!(view.wants("ep", &action), "no action mask yet: a rare mask is never skipped");
@@ -631,7 +516,7 @@ mod tests {
     fn memory_is_bounded() {
         let view = LiveView::new();
         for i in 0..(MAX_EPISODES + 5) {
-            view.record(&format!("ep{i}"), &report(0), vec![]);
+            view.record(&format!("ep{i}"), "pick up the bowl", &report(0), vec![]);
         }
         assert_eq!(view.len(), MAX_EPISODES);
         let shown = view.json(|_| Some(json!({})));
@@ -642,7 +527,7 @@ mod tests {
         assert!(!ids.contains(&view.view_id(&format!("ep{MAX_EPISODES}")).as_str()));
         view.remove("ep0");
         assert_eq!(view.len(), MAX_EPISODES - 1);
-        view.record("new", &report(0), vec![]);
+        view.record("new", "pick up the bowl", &report(0), vec![]);
         assert_eq!(view.len(), MAX_EPISODES);
     }
 }

@@ -4,194 +4,36 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use ata_backend_core::{
-    ActionChunk, AttentionRequest, Backend, BackendError, BackendInfo, CallContext,
-    CameraAttention, Observation, PredictRequest, RgbImage,
-};
-use ata_backend_grpc::DecodeLimits;
-use ata_backend_grpc::convert::{
-    check_observation, needs_decoding, observation_from_proto, precheck_observation,
+    AttentionRequest, Backend, BackendError, BackendInfo, CallContext, CameraAttention,
+    Observation, PredictRequest, RgbImage,
 };
 use ata_guidance::{
     AttentionMasker, Mask, MaskOutcome, RgbFrame, StepPlan, action_mask, blend, gaussian_blur_9x9,
 };
-use ata_proto::v1 as pb;
 
 use crate::error::ServeError;
-use crate::guidance::{FailMode, Guidance};
 use crate::live_view::{CameraCapture, LiveView};
 use crate::metrics::Metrics;
+use crate::report::{Outcome, StepOutput, StepReport, Strategy, StrategyReport, Timings};
+use crate::settings::{FailMode, Guidance};
 
-/// A guidance strategy.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Strategy {
-    /// Attention-guided mask.
-    Attention,
-    /// Action-guided cone mask.
-    Action,
-    /// Blur ablation.
-    Blur,
+/// An observation as a transport received it, decoded and validated when the step runs,
+/// against the backend's description (names, counts and declared sizes before any pixel).
+#[async_trait::async_trait]
+pub trait ObservationSource: Send {
+    /// The decoded observation, checked against `info`; errors name the field.
+    async fn decode(self, info: &BackendInfo) -> Result<Observation, ServeError>;
 }
 
-impl Strategy {
-    /// Metrics label.
-    pub fn label(self) -> &'static str {
-        match self {
-            Self::Attention => "attention",
-            Self::Action => "action",
-            Self::Blur => "blur",
-        }
+/// An observation already decoded (tests, in-process callers): only checked against the
+/// backend's cameras.
+#[async_trait::async_trait]
+impl ObservationSource for Observation {
+    async fn decode(self, info: &BackendInfo) -> Result<Observation, ServeError> {
+        ata_proto::convert::check_observation(&self, info)
+            .map_err(|e| ServeError::from_field(e, "observation"))?;
+        Ok(self)
     }
-}
-
-/// What became of a scheduled strategy on one camera.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Outcome {
-    /// The frame was changed.
-    Applied,
-    /// The input does not admit the strategy.
-    NotApplicable,
-    /// The probe failed and the fail mode is open.
-    FailedOpen,
-}
-
-impl Outcome {
-    /// Metrics label.
-    pub fn label(self) -> &'static str {
-        match self {
-            Self::Applied => "applied",
-            Self::NotApplicable => "not_applicable",
-            Self::FailedOpen => "failed_open",
-        }
-    }
-}
-
-/// One scheduled strategy on one guided camera.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StrategyReport {
-    /// Which strategy.
-    pub strategy: Strategy,
-    /// Which camera.
-    pub camera: String,
-    /// What happened.
-    pub outcome: Outcome,
-    /// Machine-readable reason (empty when applied).
-    pub reason_code: &'static str,
-    /// Human-readable reason.
-    pub reason: String,
-}
-
-/// Per-stage wall time.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct Timings {
-    /// Decode and validation.
-    pub decode: Duration,
-    /// Attention probe.
-    pub probe: Duration,
-    /// Masks and blending.
-    pub mask: Duration,
-    /// Backend predict.
-    pub predict: Duration,
-    /// Whole call.
-    pub total: Duration,
-}
-
-fn us(d: Duration) -> u64 {
-    u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
-}
-
-impl Timings {
-    /// Adds `o` stage by stage.
-    pub fn add(&mut self, o: &Timings) {
-        self.decode += o.decode;
-        self.probe += o.probe;
-        self.mask += o.mask;
-        self.predict += o.predict;
-        self.total += o.total;
-    }
-
-    /// The wire form, microseconds.
-    pub fn to_proto(&self) -> pb::StageTimings {
-        pb::StageTimings {
-            decode_us: us(self.decode),
-            probe_us: us(self.probe),
-            mask_us: us(self.mask),
-            predict_us: us(self.predict),
-            total_us: us(self.total),
-        }
-    }
-}
-
-/// What guidance did on one step.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StepReport {
-    /// Step index used for scheduling.
-    pub step: u64,
-    /// What the schedule asked for.
-    pub plan: StepPlan,
-    /// Probed layer.
-    pub layer: u32,
-    /// One entry per scheduled strategy and guided camera.
-    pub strategies: Vec<StrategyReport>,
-    /// Stage timings.
-    pub timings: Timings,
-}
-
-impl StepReport {
-    /// Whether any strategy changed any frame.
-    pub fn any_applied(&self) -> bool {
-        self.strategies.iter().any(|s| s.outcome == Outcome::Applied)
-    }
-
-    /// Whether `strategy` changed at least one frame.
-    pub fn applied(&self, strategy: Strategy) -> bool {
-        self.strategies.iter().any(|s| s.strategy == strategy && s.outcome == Outcome::Applied)
-    }
-
-    /// Outcomes that failed open.
-    pub fn fail_open_count(&self) -> u64 {
-        self.strategies.iter().filter(|s| s.outcome == Outcome::FailedOpen).count() as u64
-    }
-
-    /// The wire form.
-    pub fn to_proto(&self) -> pb::GuidanceReport {
-        let strategies = self
-            .strategies
-            .iter()
-            .map(|s| pb::StrategyReport {
-                strategy: match s.strategy {
-                    Strategy::Attention => pb::Strategy::Attention,
-                    Strategy::Action => pb::Strategy::Action,
-                    Strategy::Blur => pb::Strategy::Blur,
-                } as i32,
-                camera: s.camera.clone(),
-                outcome: match s.outcome {
-                    Outcome::Applied => pb::Outcome::Applied,
-                    Outcome::NotApplicable => pb::Outcome::NotApplicable,
-                    Outcome::FailedOpen => pb::Outcome::FailedOpen,
-                } as i32,
-                reason_code: s.reason_code.to_string(),
-                reason: s.reason.clone(),
-            })
-            .collect();
-        pb::GuidanceReport {
-            step: self.step,
-            attention_scheduled: self.plan.attention,
-            action_scheduled: self.plan.action,
-            blur_scheduled: self.plan.blur,
-            layer: self.layer,
-            strategies,
-            timings: Some(self.timings.to_proto()),
-        }
-    }
-}
-
-/// The result of one step.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StepOutput {
-    /// The backend's actions.
-    pub actions: ActionChunk,
-    /// What guidance did.
-    pub report: StepReport,
 }
 
 enum ProbeFailure {
@@ -204,13 +46,11 @@ enum ProbeFailure {
 /// Runs steps against one backend.
 pub struct Pipeline {
     backend: Arc<dyn Backend>,
-    limits: DecodeLimits,
     metrics: Arc<Metrics>,
     view: Option<Arc<LiveView>>,
-    /// Image decodes running at once (one per CPU).
-    decoders: Arc<tokio::sync::Semaphore>,
 }
 
+/// One guided camera's state through a step.
 struct Guided {
     index: usize,
     name: String,
@@ -219,12 +59,21 @@ struct Guided {
     masks: Option<Vec<(Strategy, Mask)>>,
 }
 
+/// The working state of one step.
+struct Step<'a> {
+    info: &'a BackendInfo,
+    guidance: &'a Guidance,
+    context: &'a CallContext,
+    obs: Observation,
+    guided: Vec<Guided>,
+    reports: Vec<StrategyReport>,
+    timings: Timings,
+}
+
 impl Pipeline {
     /// A pipeline over `backend`.
-    pub fn new(backend: Arc<dyn Backend>, limits: DecodeLimits, metrics: Arc<Metrics>) -> Self {
-        let cpus = std::thread::available_parallelism().map_or(1, usize::from);
-        let decoders = Arc::new(tokio::sync::Semaphore::new(cpus));
-        Self { backend, limits, metrics, view: None, decoders }
+    pub fn new(backend: Arc<dyn Backend>, metrics: Arc<Metrics>) -> Self {
+        Self { backend, metrics, view: None }
     }
 
     /// Keeps each episode's latest frames and masks in `view` (the live view).
@@ -243,147 +92,48 @@ impl Pipeline {
         &self.backend
     }
 
-    /// Decodes and validates an observation against the backend's cameras. Names, counts
-    /// and declared sizes are checked before any image is decoded; PNG and JPEG frames are
-    /// decoded on a blocking thread (at most one decode per CPU at once), never on the async
-    /// workers that serve other calls.
-    pub async fn decode(
-        &self,
-        info: &BackendInfo,
-        observation: pb::Observation,
-    ) -> Result<Observation, ServeError> {
-        let invalid = |e| ServeError::from_field(e, "observation");
-        precheck_observation(&observation, info, &self.limits).map_err(invalid)?;
-        let obs = if needs_decoding(&observation) {
-            let _permit = self
-                .decoders
-                .acquire()
-                .await
-                .map_err(|_| ServeError::Unavailable("the server is shutting down".into()))?;
-            let limits = self.limits;
-            tokio::task::spawn_blocking(move || observation_from_proto(observation, &limits))
-                .await
-                .map_err(|e| ServeError::Internal(format!("image decoding: {e}")))?
-        } else {
-            observation_from_proto(observation, &self.limits)
-        };
-        let obs = obs.map_err(invalid)?;
-        check_observation(&obs, info).map_err(invalid)?;
-        Ok(obs)
-    }
-
-    /// Runs one step: decode, plan, probe, mask, blend, predict.
+    /// Runs one step: decode, plan, then each scheduled strategy in order, then predict.
     pub async fn run(
         &self,
         info: &BackendInfo,
         guidance: &Guidance,
         context: CallContext,
-        observation: pb::Observation,
+        observation: impl ObservationSource,
     ) -> Result<StepOutput, ServeError> {
         let start = Instant::now();
-        let mut timings = Timings::default();
-        let mut obs = self.decode(info, observation).await?;
-        timings.decode = start.elapsed();
-        self.metrics.stage_decode.observe(timings.decode.as_secs_f64());
+        let obs = observation.decode(info).await?;
+        let decode = start.elapsed();
+        self.metrics.stage_decode.observe(decode.as_secs_f64());
 
-        let step = context.step;
-        let plan = guidance.schedule.plan(step);
+        let plan = guidance.schedule.plan(context.step);
         // Live view: keep this step's frames and masks only when it will copy them.
         let keep = self.view.as_ref().is_some_and(|v| v.wants(&context.episode_id, &plan));
-        let mut reports = Vec::new();
-        let mut guided: Vec<Guided> = Vec::new();
-        for name in &guidance.cameras {
-            match obs.cameras.iter().position(|c| &c.name == name) {
-                Some(index) => guided.push(Guided {
-                    index,
-                    name: name.clone(),
-                    frame: None,
-                    masks: keep.then(Vec::new),
-                }),
-                None => {
-                    for (on, s) in [
-                        (plan.attention, Strategy::Attention),
-                        (plan.action, Strategy::Action),
-                        (plan.blur, Strategy::Blur),
-                    ] {
-                        if on {
-                            reports.push(not_applicable(
-                                s,
-                                name,
-                                "camera_not_in_observation",
-                                format!("guided camera {name:?} is not in this observation"),
-                            ));
-                        }
-                    }
-                }
+        let mut step = Step {
+            info,
+            guidance,
+            context: &context,
+            obs,
+            guided: Vec::new(),
+            reports: Vec::new(),
+            timings: Timings { decode, ..Timings::default() },
+        };
+        step.find_guided_cameras(plan, keep);
+        for strategy in plan.strategies() {
+            if step.guided.is_empty() {
+                break;
             }
-        }
-
-        if plan.attention && !guided.is_empty() {
-            self.attention_stage(
-                info,
-                guidance,
-                &context,
-                &obs,
-                &mut guided,
-                &mut reports,
-                &mut timings,
-            )
-            .await?;
+            match strategy {
+                Strategy::Attention => self.attention_stage(&mut step).await?,
+                Strategy::Action => step.timed_mask(Step::action_stage)?,
+                Strategy::Blur => step.timed_mask(Step::blur_stage)?,
+            }
         }
         let mask_start = Instant::now();
-        if plan.action {
-            for g in &mut guided {
-                let cam = &obs.cameras[g.index];
-                let report = match (&cam.camera, &obs.state.eef) {
-                    (None, _) => not_applicable(
-                        Strategy::Action,
-                        &g.name,
-                        "no_camera_params",
-                        "the frame carries no camera params (intrinsics, pose)".into(),
-                    ),
-                    (_, None) => not_applicable(
-                        Strategy::Action,
-                        &g.name,
-                        "no_eef_pose",
-                        "the observation carries no end-effector pose (state.eef)".into(),
-                    ),
-                    (Some(camera), Some(eef)) => {
-                        let (w, h) = (cam.image.width(), cam.image.height());
-                        let outcome = action_mask(eef, &guidance.cone, camera, w, h)
-                            .map_err(|e| ServeError::Internal(format!("action mask: {e}")))?;
-                        apply(Strategy::Action, g, &cam.image, outcome, guidance.background)?
-                    }
-                };
-                reports.push(report);
-            }
-        }
-        if plan.blur {
-            for g in &mut guided {
-                let frame = match g.frame.take() {
-                    Some(f) => f,
-                    None => obs.cameras[g.index].image.to_frame().map_err(internal)?,
-                };
-                g.frame = Some(gaussian_blur_9x9(&frame));
-                reports.push(applied(Strategy::Blur, &g.name));
-            }
-        }
-        let mut captures = Vec::new();
-        for g in guided {
-            // Live view only: reference-counted handles, no pixel copies.
-            let received = g.masks.is_some().then(|| obs.cameras[g.index].image.clone());
-            let changed = g.frame.is_some();
-            if let Some(frame) = g.frame {
-                obs.cameras[g.index].image = RgbImage::from_frame(frame);
-            }
-            if let (Some(frame), Some(masks)) = (received, g.masks) {
-                let seen = changed.then(|| obs.cameras[g.index].image.clone());
-                captures.push(CameraCapture { camera: g.name, frame, seen, masks });
-            }
-        }
-        timings.mask += mask_start.elapsed();
-        self.metrics.stage_mask.observe(timings.mask.as_secs_f64());
+        let captures = step.finish_frames();
+        step.timings.mask += mask_start.elapsed();
+        self.metrics.stage_mask.observe(step.timings.mask.as_secs_f64());
 
+        let Step { obs, reports, mut timings, .. } = step;
         let predict_start = Instant::now();
         let actions =
             self.backend.predict(PredictRequest { observation: &obs, context: &context }).await?;
@@ -393,26 +143,26 @@ impl Pipeline {
         timings.total = start.elapsed();
         self.metrics.stage_total.observe(timings.total.as_secs_f64());
 
-        let report =
-            StepReport { step, plan, layer: guidance.schedule.layer, strategies: reports, timings };
+        let report = StepReport {
+            step: context.step,
+            plan,
+            layer: guidance.schedule.layer,
+            strategies: reports,
+            timings,
+        };
         self.metrics.record_report(&report);
         if let Some(view) = &self.view {
-            view.record(&context.episode_id, &report, captures);
+            view.record(&context.episode_id, &obs.instruction, &report, captures);
         }
         Ok(StepOutput { actions, report })
     }
 
-    #[allow(clippy::too_many_arguments)]
-    async fn attention_stage(
-        &self,
-        info: &BackendInfo,
-        guidance: &Guidance,
-        context: &CallContext,
-        obs: &Observation,
-        guided: &mut [Guided],
-        reports: &mut Vec<StrategyReport>,
-        timings: &mut Timings,
-    ) -> Result<(), ServeError> {
+    /// Probes the backend's attention for every guided camera and applies the masks; a
+    /// failed probe fails open or closed as configured.
+    async fn attention_stage(&self, step: &mut Step<'_>) -> Result<(), ServeError> {
+        let Step { info, guidance, context, .. } = *step;
+        let (obs, guided, reports, timings) =
+            (&step.obs, &mut step.guided, &mut step.reports, &mut step.timings);
         let probe_start = Instant::now();
         let cameras: Vec<String> = guided.iter().map(|g| g.name.clone()).collect();
         let result = if !info.supports_attention {
@@ -532,33 +282,106 @@ impl Pipeline {
     }
 }
 
+impl Step<'_> {
+    /// Which of the guided cameras this observation has; each scheduled strategy is
+    /// reported not applicable on the ones it lacks.
+    fn find_guided_cameras(&mut self, plan: StepPlan, keep: bool) {
+        for name in &self.guidance.cameras {
+            match self.obs.cameras.iter().position(|c| &c.name == name) {
+                Some(index) => self.guided.push(Guided {
+                    index,
+                    name: name.clone(),
+                    frame: None,
+                    masks: keep.then(Vec::new),
+                }),
+                None => {
+                    for s in plan.strategies() {
+                        self.reports.push(StrategyReport::not_applicable(
+                            s,
+                            name,
+                            "camera_not_in_observation",
+                            format!("guided camera {name:?} is not in this observation"),
+                        ));
+                    }
+                }
+            }
+        }
+    }
+
+    /// Runs `stage`, adding its time to the mask stage.
+    fn timed_mask(
+        &mut self,
+        stage: fn(&mut Self) -> Result<(), ServeError>,
+    ) -> Result<(), ServeError> {
+        let start = Instant::now();
+        let result = stage(self);
+        self.timings.mask += start.elapsed();
+        result
+    }
+
+    /// The action cone on every guided camera that has camera params, with the eef pose.
+    fn action_stage(&mut self) -> Result<(), ServeError> {
+        for g in &mut self.guided {
+            let cam = &self.obs.cameras[g.index];
+            let report = match (&cam.camera, &self.obs.state.eef) {
+                (None, _) => StrategyReport::not_applicable(
+                    Strategy::Action,
+                    &g.name,
+                    "no_camera_params",
+                    "the frame carries no camera params (intrinsics, pose)".into(),
+                ),
+                (_, None) => StrategyReport::not_applicable(
+                    Strategy::Action,
+                    &g.name,
+                    "no_eef_pose",
+                    "the observation carries no end-effector pose (state.eef)".into(),
+                ),
+                (Some(camera), Some(eef)) => {
+                    let (w, h) = (cam.image.width(), cam.image.height());
+                    let outcome = action_mask(eef, &self.guidance.cone, camera, w, h)
+                        .map_err(|e| ServeError::Internal(format!("action mask: {e}")))?;
+                    apply(Strategy::Action, g, &cam.image, outcome, self.guidance.background)?
+                }
+            };
+            self.reports.push(report);
+        }
+        Ok(())
+    }
+
+    /// The blur ablation on every guided camera.
+    fn blur_stage(&mut self) -> Result<(), ServeError> {
+        for g in &mut self.guided {
+            let frame = match g.frame.take() {
+                Some(f) => f,
+                None => self.obs.cameras[g.index].image.to_frame().map_err(internal)?,
+            };
+            g.frame = Some(gaussian_blur_9x9(&frame));
+            self.reports.push(StrategyReport::applied(Strategy::Blur, &g.name));
+        }
+        Ok(())
+    }
+
+    /// Puts each guided frame back into the observation; returns the live view's captures.
+    fn finish_frames(&mut self) -> Vec<CameraCapture> {
+        let mut captures = Vec::new();
+        for g in std::mem::take(&mut self.guided) {
+            // Live view only: reference-counted handles, no pixel copies.
+            let received = g.masks.is_some().then(|| self.obs.cameras[g.index].image.clone());
+            let changed = g.frame.is_some();
+            if let Some(frame) = g.frame {
+                self.obs.cameras[g.index].image = RgbImage::from_frame(frame);
+            }
+            if let (Some(frame), Some(masks)) = (received, g.masks) {
+                let seen = changed.then(|| self.obs.cameras[g.index].image.clone());
+                captures.push(CameraCapture { camera: g.name, frame, seen, masks });
+            }
+        }
+        captures
+    }
+}
+
 fn internal(e: ata_backend_core::GuidanceError) -> ServeError {
     ServeError::Internal(e.to_string())
-}
-
-fn applied(strategy: Strategy, camera: &str) -> StrategyReport {
-    StrategyReport {
-        strategy,
-        camera: camera.to_string(),
-        outcome: Outcome::Applied,
-        reason_code: "",
-        reason: String::new(),
-    }
-}
-
-fn not_applicable(
-    strategy: Strategy,
-    camera: &str,
-    code: &'static str,
-    reason: String,
-) -> StrategyReport {
-    StrategyReport {
-        strategy,
-        camera: camera.to_string(),
-        outcome: Outcome::NotApplicable,
-        reason_code: code,
-        reason,
-    }
 }
 
 /// Blends `outcome` into the camera's working frame (created from `image` on first use).
@@ -580,10 +403,10 @@ fn apply(
             if let Some(kept) = &mut g.masks {
                 kept.push((strategy, mask));
             }
-            Ok(applied(strategy, &g.name))
+            Ok(StrategyReport::applied(strategy, &g.name))
         }
         MaskOutcome::NotApplicable(why) => {
-            Ok(not_applicable(strategy, &g.name, why.code(), why.to_string()))
+            Ok(StrategyReport::not_applicable(strategy, &g.name, why.code(), why.to_string()))
         }
     }
 }

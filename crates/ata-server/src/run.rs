@@ -21,9 +21,14 @@ use crate::app::{App, HEALTH_SERVICES};
 use crate::auth::BearerAuth;
 use crate::config::{BackendSpec, Config, LogFormat, ServeArgs};
 use crate::cpu_latency::{CPU_LATENCY_DEVICE, CpuWakeupLatency};
-use crate::metrics::{Metrics, serve_metrics};
+use crate::metrics::Metrics;
 use crate::pipeline::Pipeline;
-use crate::service::AtaServiceImpl;
+use crate::shutdown::{shutdown_signal, until_true};
+use crate::transport::decode::Decoder;
+use crate::transport::grpc::AtaServiceImpl;
+use crate::transport::live_view_http::start_live_view;
+use crate::transport::metrics_http::serve_metrics;
+use crate::transport::openpi::start_openpi;
 
 /// The `grpc.health.v1` service name that reports SERVING as long as the process serves
 /// (liveness probes); `""` and `ata.v1.AtaService` follow the backend (readiness probes).
@@ -60,15 +65,6 @@ impl RunningServer {
         self.shutdown();
         self.wait().await
     }
-}
-
-async fn until_true(mut rx: watch::Receiver<bool>) {
-    shutting_down(&mut rx).await;
-}
-
-/// Resolves once the shutdown flag is set (at once if it already is).
-pub(crate) async fn shutting_down(rx: &mut watch::Receiver<bool>) {
-    let _ = rx.wait_for(|v| *v).await;
 }
 
 /// The backend `config.backend` names. Must run inside a tokio runtime.
@@ -200,7 +196,16 @@ fn backend_from_spec(config: &Config, spec: BackendSpec) -> anyhow::Result<Arc<d
 
 /// Binds `config.listen` (port 0 picks a free one) and starts serving with `backend`.
 pub async fn start(config: Config, backend: Arc<dyn Backend>) -> anyhow::Result<RunningServer> {
-    start_with_collectors(config, backend, Vec::new()).await
+    start_with_collectors(config, backend, Vec::new(), Startup::Lenient).await
+}
+
+/// What starting does when the backend answers but the configured guidance does not fit it.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Startup {
+    /// Serve NOT_SERVING and answer FAILED_PRECONDITION until the backend changes (embedding).
+    Lenient,
+    /// Refuse to start, naming the setting (`ata serve`).
+    Strict,
 }
 
 /// [`start`], with extra collectors on `/metrics` (a backend pool's per-endpoint metrics).
@@ -208,6 +213,7 @@ async fn start_with_collectors(
     config: Config,
     backend: Arc<dyn Backend>,
     collectors: Collectors,
+    startup: Startup,
 ) -> anyhow::Result<RunningServer> {
     config.validate()?;
     let auth = match config.auth_token()? {
@@ -253,7 +259,8 @@ async fn start_with_collectors(
     let limits = DecodeLimits { max_pixels: config.max_pixels, max_cameras: config.max_cameras };
     let max_in_flight = config.max_in_flight;
     let view = config.view_addr()?.map(|_| Arc::new(crate::live_view::LiveView::new()));
-    let pipeline = Pipeline::new(backend, limits, Arc::clone(&metrics)).with_live_view(view);
+    let decoder = Decoder::new(limits);
+    let pipeline = Pipeline::new(backend, Arc::clone(&metrics)).with_live_view(view);
     let grace = Duration::from_secs(config.shutdown_grace_s);
     let max_message = config.max_message_bytes;
     let app = Arc::new(App::new(
@@ -264,6 +271,13 @@ async fn start_with_collectors(
         shutdown_rx.clone(),
     ));
     if !app.refresh_backend().await {
+        if let (Startup::Strict, Some(misfit)) = (startup, app.guidance_misfit()) {
+            anyhow::bail!(
+                "{misfit}. Set the guidance for this backend (--preset, --layer, \
+                 --attention-freq, --guide-cameras, or the [guidance] section; --preset none \
+                 turns guidance off) and start again"
+            );
+        }
         tracing::warn!(
             "the backend is not ready (no answer yet, or the guidance does not fit it); \
              serving NOT_SERVING until it is"
@@ -273,8 +287,8 @@ async fn start_with_collectors(
     if let Some(l) = metrics_listener {
         tokio::spawn(serve_metrics(l, Arc::clone(&metrics), auth.clone(), shutdown_rx.clone()));
     }
-    let openpi_addr = crate::openpi::start(&app, shutdown_rx.clone()).await?;
-    let view_addr = crate::live_view::start(&app, auth.clone(), shutdown_rx.clone()).await?;
+    let openpi_addr = start_openpi(&app, &decoder, shutdown_rx.clone()).await?;
+    let view_addr = start_live_view(&app, auth.clone(), shutdown_rx.clone()).await?;
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(ata_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -283,9 +297,10 @@ async fn start_with_collectors(
         .register_encoded_file_descriptor_set(ata_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
-    let service = AtaServiceServer::new(AtaServiceImpl::new(Arc::clone(&app), max_in_flight))
-        .max_decoding_message_size(max_message)
-        .max_encoding_message_size(max_message);
+    let service =
+        AtaServiceServer::new(AtaServiceImpl::new(Arc::clone(&app), decoder, max_in_flight))
+            .max_decoding_message_size(max_message)
+            .max_encoding_message_size(max_message);
     use tonic::service::interceptor::InterceptedService;
     let mut builder = server_builder();
     if let Some(tls) = tls {
@@ -376,31 +391,6 @@ pub fn init_tracing(format: LogFormat, filter: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Resolves on SIGINT or SIGTERM.
-pub async fn shutdown_signal() {
-    let ctrl_c = async {
-        if let Err(e) = tokio::signal::ctrl_c().await {
-            tracing::error!(error = %e, "cannot listen for SIGINT");
-            std::future::pending::<()>().await;
-        }
-    };
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(e) => {
-                tracing::error!(error = %e, "cannot listen for SIGTERM");
-                std::future::pending::<()>().await;
-            }
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
-}
-
 /// The tokio runtime `ata serve` (and `ata mock-backend`) runs on: multi-threaded, one worker
 /// per CPU unless `worker_threads` says otherwise (the benchmark builds its middleware with
 /// this too, so it measures what ships). Tokio's default scheduler settings measured best
@@ -437,7 +427,7 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
     };
     server_runtime(config.worker_threads)?.block_on(async move {
         let (backend, collectors) = backend_and_collectors(&config)?;
-        let server = start_with_collectors(config, backend, collectors).await?;
+        let server = start_with_collectors(config, backend, collectors, Startup::Strict).await?;
         // A closed stdout (a script that read the first line and went) must not kill the
         // server: write errors are ignored, unlike println!'s panic.
         let say = |line: String| {

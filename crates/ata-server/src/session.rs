@@ -1,16 +1,15 @@
 //! Episode sessions: per-episode step counter, resolved guidance and totals; a cap on open
 //! episodes and idle-TTL eviction.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use ata_backend_core::clip;
-use ata_proto::v1 as pb;
 
 use crate::error::ServeError;
-use crate::guidance::Guidance;
-use crate::pipeline::{StepReport, Timings};
+use crate::report::{StepReport, Strategy, Timings};
+use crate::settings::Guidance;
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
@@ -23,15 +22,13 @@ pub struct Summary {
     pub steps: u64,
     /// Steps with at least one strategy applied.
     pub guided_steps: u64,
-    /// Steps with attention applied.
-    pub attention_steps: u64,
-    /// Steps with action applied.
-    pub action_steps: u64,
+    /// Steps with each strategy applied (strategies never applied are absent).
+    pub applied_steps: BTreeMap<Strategy, u64>,
     /// Strategy outcomes that failed open.
     pub fail_open: u64,
     /// Failed calls.
     pub errors: u64,
-    /// Summed timings.
+    /// Sums of the per-call timings as reported (whole microseconds each).
     pub timings: Timings,
 }
 
@@ -42,27 +39,21 @@ impl Summary {
             Ok(r) => {
                 self.steps += 1;
                 self.guided_steps += u64::from(r.any_applied());
-                self.attention_steps += u64::from(r.applied(crate::pipeline::Strategy::Attention));
-                self.action_steps += u64::from(r.applied(crate::pipeline::Strategy::Action));
+                for s in Strategy::ALL {
+                    if r.applied(s) {
+                        *self.applied_steps.entry(s).or_default() += 1;
+                    }
+                }
                 self.fail_open += r.fail_open_count();
-                self.timings.add(&r.timings);
+                self.timings.add(&r.timings.whole_micros());
             }
             Err(()) => self.errors += 1,
         }
     }
 
-    /// The wire form.
-    pub fn to_proto(&self, episode_id: &str) -> pb::EpisodeSummary {
-        pb::EpisodeSummary {
-            episode_id: episode_id.to_string(),
-            steps: self.steps,
-            guided_steps: self.guided_steps,
-            attention_steps: self.attention_steps,
-            action_steps: self.action_steps,
-            fail_open: self.fail_open,
-            total_timings: Some(self.timings.to_proto()),
-            errors: self.errors,
-        }
+    /// Steps with `strategy` applied.
+    pub fn steps_with(&self, strategy: Strategy) -> u64 {
+        self.applied_steps.get(&strategy).copied().unwrap_or(0)
     }
 }
 
@@ -238,7 +229,7 @@ impl SessionStore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::guidance::Fixed;
+    use crate::settings::Fixed;
     use ata_backend_core::Backend;
 
     fn guidance() -> Arc<Guidance> {

@@ -10,12 +10,12 @@ use std::time::Duration;
 
 use ata_backend_core::{Backend, Observation, RgbImage};
 use ata_backend_grpc::DecodeLimits;
-use ata_backend_grpc::convert::observation_from_proto;
 use ata_backend_mock::{MockBackend, MockConfig, mock_actions};
 use ata_guidance::{
     ActionCone, AttentionGrid, AttentionMap, DEFAULT_BACKGROUND, MaskOutcome, action_mask,
     attention_mask, blend,
 };
+use ata_proto::convert::observation_from_proto;
 use ata_server::{Config, RunningServer};
 use bytes::Bytes;
 use tonic::transport::{Channel, Endpoint};

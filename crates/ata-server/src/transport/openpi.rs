@@ -8,79 +8,65 @@ use ata_openpi::rmpv::Value;
 use ata_openpi::{Opened, Policy, Reply};
 use ata_proto::v1 as pb;
 
-use crate::app::App;
+use crate::app::{ActCall, App, Episode};
 use crate::error::{ServeError, code_label};
+use crate::report::{StepReport, Strategy};
 use crate::session::Session;
+use crate::transport::decode::Decoder;
 
 /// The [`Policy`] the openpi server runs: [`App`]'s episodes.
 pub(crate) struct OpenpiBridge {
     pub(crate) app: Arc<App>,
+    pub(crate) decoder: Arc<Decoder>,
 }
 
 fn message(e: &ServeError) -> String {
     format!("ata: {}: {e}", code_label(e.code()))
 }
 
-fn strategy_name(v: i32) -> &'static str {
-    match pb::Strategy::try_from(v) {
-        Ok(pb::Strategy::Attention) => "attention",
-        Ok(pb::Strategy::Action) => "action",
-        Ok(pb::Strategy::Blur) => "blur",
-        _ => "unspecified",
-    }
-}
-
-fn outcome_name(v: i32) -> &'static str {
-    match pb::Outcome::try_from(v) {
-        Ok(pb::Outcome::Applied) => "applied",
-        Ok(pb::Outcome::NotApplicable) => "not_applicable",
-        Ok(pb::Outcome::FailedOpen) => "failed_open",
-        _ => "unspecified",
-    }
-}
-
 fn s(k: &str, v: Value) -> (Value, Value) {
     (Value::from(k), v)
 }
 
+fn micros(d: std::time::Duration) -> Value {
+    Value::from(u64::try_from(d.as_micros()).unwrap_or(u64::MAX))
+}
+
 /// What guidance did on one step, as the reply's `"ata"` entry.
-fn report_value(episode_id: &str, g: &pb::GuidanceReport) -> Value {
-    let strategies = g
+fn report_value(episode_id: &str, r: &StepReport) -> Value {
+    let strategies = r
         .strategies
         .iter()
-        .map(|r| {
+        .map(|x| {
             Value::Map(vec![
-                s("strategy", Value::from(strategy_name(r.strategy))),
-                s("camera", Value::from(r.camera.as_str())),
-                s("outcome", Value::from(outcome_name(r.outcome))),
-                s("reason_code", Value::from(r.reason_code.as_str())),
-                s("reason", Value::from(r.reason.as_str())),
+                s("strategy", Value::from(x.strategy.name())),
+                s("camera", Value::from(x.camera.as_str())),
+                s("outcome", Value::from(x.outcome.label())),
+                s("reason_code", Value::from(x.reason_code)),
+                s("reason", Value::from(x.reason.as_str())),
             ])
         })
         .collect();
-    let applied = |st: pb::Strategy| {
-        g.strategies
-            .iter()
-            .any(|r| r.strategy == st as i32 && r.outcome == pb::Outcome::Applied as i32)
-    };
-    let t = g.timings.unwrap_or_default();
+    let scheduled = r.plan.strategies().map(|x| Value::from(x.name())).collect();
+    let t = &r.timings;
     Value::Map(vec![
         s("episode_id", Value::from(episode_id)),
-        s("step", Value::from(g.step)),
-        s("layer", Value::from(g.layer)),
-        s("attention_scheduled", Value::from(g.attention_scheduled)),
-        s("action_scheduled", Value::from(g.action_scheduled)),
-        s("attention_applied", Value::from(applied(pb::Strategy::Attention))),
-        s("action_applied", Value::from(applied(pb::Strategy::Action))),
+        s("step", Value::from(r.step)),
+        s("layer", Value::from(r.layer)),
+        s("scheduled", Value::Array(scheduled)),
+        s("attention_scheduled", Value::from(r.plan.fires(Strategy::Attention))),
+        s("action_scheduled", Value::from(r.plan.fires(Strategy::Action))),
+        s("attention_applied", Value::from(r.applied(Strategy::Attention))),
+        s("action_applied", Value::from(r.applied(Strategy::Action))),
         s("strategies", Value::Array(strategies)),
         s(
             "timings_us",
             Value::Map(vec![
-                s("decode", Value::from(t.decode_us)),
-                s("probe", Value::from(t.probe_us)),
-                s("mask", Value::from(t.mask_us)),
-                s("predict", Value::from(t.predict_us)),
-                s("total", Value::from(t.total_us)),
+                s("decode", micros(t.decode)),
+                s("probe", micros(t.probe)),
+                s("mask", micros(t.mask)),
+                s("predict", micros(t.predict)),
+                s("total", micros(t.total)),
             ]),
         ),
     ])
@@ -92,11 +78,9 @@ impl Policy for OpenpiBridge {
 
     async fn open(&self) -> Result<Opened<Arc<Session>>, String> {
         let (info, _) = self.app.current().map_err(|e| message(&e))?;
-        let session = self.app.start_episode(&pb::StartEpisodeRequest::default()).map_err(|e| {
-            self.app.metrics.request("openpi.connect", e.code());
-            message(&e)
-        })?;
-        self.app.metrics.request("openpi.connect", tonic::Code::Ok);
+        let session = self.app.start_episode(None);
+        self.app.metrics.count("openpi.connect", &session);
+        let session = session.map_err(|e| message(&e))?;
         let g = &session.guidance;
         let cameras: Vec<String> = info.cameras.iter().map(|c| c.name.clone()).collect();
         let metadata = Value::Map(vec![
@@ -111,7 +95,7 @@ impl Policy for OpenpiBridge {
                 "guided_cameras",
                 Value::Array(g.cameras.iter().map(|c| Value::from(c.as_str())).collect()),
             ),
-            s("guidance", Value::from(format!("{:?}", g.schedule))),
+            s("guidance", Value::from(g.describe())),
         ]);
         Ok(Opened { episode: session, metadata, cameras })
     }
@@ -121,29 +105,24 @@ impl Policy for OpenpiBridge {
         session: &mut Arc<Session>,
         observation: pb::Observation,
     ) -> Result<Reply, String> {
-        let request = pb::ActRequest { observation: Some(observation), ..Default::default() };
-        let result = self.app.act(request, Some(session)).await;
-        let r = match result {
-            Ok(r) => {
-                self.app.metrics.request("openpi.infer", tonic::Code::Ok);
-                r
-            }
-            Err(e) => {
-                self.app.metrics.request("openpi.infer", e.code());
-                return Err(message(&e));
-            }
+        let call = ActCall {
+            episode: Episode::Open(session),
+            step: None,
+            overrides: None,
+            observation: self.decoder.wire(observation),
         };
-        let actions = r.actions.unwrap_or_default();
-        let guidance = r.guidance.unwrap_or_default();
-        let predict_ms = guidance.timings.map_or(0.0, |t| t.predict_us as f64 / 1e3);
+        let result = self.app.act(call).await;
+        self.app.metrics.count("openpi.infer", &result);
+        let output = result.map_err(|e| message(&e))?;
+        let predict_ms = output.report.timings.predict.as_secs_f64() * 1e3;
         Ok(Reply {
-            horizon: actions.horizon as usize,
-            dim: actions.dim as usize,
-            actions: actions.values,
+            horizon: output.actions.horizon as usize,
+            dim: output.actions.dim as usize,
             extra: vec![
-                ("ata".into(), report_value(&session.id, &guidance)),
+                ("ata".into(), report_value(&session.id, &output.report)),
                 ("policy_timing".into(), Value::Map(vec![s("infer_ms", Value::F64(predict_ms))])),
             ],
+            actions: output.actions.values,
         })
     }
 
@@ -159,8 +138,9 @@ impl Policy for OpenpiBridge {
 
 /// Binds `openpi.listen` (when set) and serves openpi's protocol over `app` until shutdown.
 /// Returns the bound address.
-pub(crate) async fn start(
+pub(crate) async fn start_openpi(
     app: &Arc<App>,
+    decoder: &Arc<Decoder>,
     shutdown: tokio::sync::watch::Receiver<bool>,
 ) -> anyhow::Result<Option<std::net::SocketAddr>> {
     use anyhow::Context;
@@ -195,7 +175,7 @@ pub(crate) async fn start(
         state = ?mapper.states(), prompt = mapper.prompt_key(),
         "openpi websocket policy server listening"
     );
-    let policy = Arc::new(OpenpiBridge { app: Arc::clone(app) });
+    let policy = Arc::new(OpenpiBridge { app: Arc::clone(app), decoder: Arc::clone(decoder) });
     tokio::spawn(ata_openpi::serve(listener, policy, Arc::new(mapper), options, shutdown));
     Ok(Some(bound))
 }

@@ -4,13 +4,13 @@
 use std::collections::BTreeMap;
 use std::io::Cursor;
 
+use crate::v1 as pb;
 use ata_backend_core::{
     ActionChunk, BackendInfo, CallContext, CameraAttention, CameraInput, CameraSpec, EefPose,
     GuidanceError, ImageTransform, Observation, Orientation, PinholeCamera, RgbImage, RobotState,
     TokenLayout, clip,
 };
 use ata_guidance::{CameraPose, Intrinsics};
-use ata_proto::v1 as pb;
 use bytes::Bytes;
 use image::{DynamicImage, ImageDecoder};
 

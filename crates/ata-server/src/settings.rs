@@ -1,10 +1,10 @@
-//! Resolved guidance settings: the server default, per-episode and per-request overrides.
+//! Guidance settings in force: the server default, per-episode and per-request overrides,
+//! resolved and checked against the backend.
 
 use std::time::Duration;
 
 use ata_backend_core::{BackendInfo, GuidanceError, clip};
 use ata_guidance::{ActionCone, AttentionFrequency, AttentionMap, BlurSchedule, Schedule, preset};
-use ata_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 
 /// What to do when the attention probe fails or runs past its budget.
@@ -41,41 +41,8 @@ pub struct Overrides {
     pub z_depth: Option<f64>,
     /// Blur ablation.
     pub blur: Option<String>,
-}
-
-impl TryFrom<&pb::GuidanceOverrides> for Overrides {
-    type Error = GuidanceError;
-
-    /// The wire overrides; an unknown `fail_mode` value is refused like an unknown encoding.
-    fn try_from(o: &pb::GuidanceOverrides) -> Result<Self, GuidanceError> {
-        let fail_mode = match pb::FailMode::try_from(o.fail_mode) {
-            Ok(pb::FailMode::Open) => Some(FailMode::Open),
-            Ok(pb::FailMode::Closed) => Some(FailMode::Closed),
-            Ok(pb::FailMode::Unspecified) => None,
-            Err(_) => {
-                return Err(GuidanceError::new(
-                    "fail_mode",
-                    format!(
-                        "unknown value {}: must be FAIL_MODE_UNSPECIFIED (0, keep the default), \
-                         FAIL_MODE_OPEN (1) or FAIL_MODE_CLOSED (2)",
-                        o.fail_mode
-                    ),
-                ));
-            }
-        };
-        Ok(Self {
-            preset: o.preset.clone(),
-            attention_freq: o.attention_freq.clone(),
-            layer: o.layer,
-            action_step: o.action_step,
-            cameras: o.cameras.as_ref().map(|c| c.names.clone()),
-            fail_mode,
-            probe_budget_ms: o.probe_budget_ms,
-            alpha_deg: o.alpha_deg,
-            z_depth: o.z_depth,
-            blur: o.blur.clone(),
-        })
-    }
+    /// Blend background.
+    pub background: Option<[u8; 3]>,
 }
 
 /// Guidance in force for an episode or call, validated against the backend.
@@ -161,7 +128,8 @@ fn preset_names(reason: &str) -> &str {
     reason.rfind("; ").map_or("see GuidanceOverrides.preset", |i| &reason[i + 2..])
 }
 
-fn freq_text(f: AttentionFrequency) -> String {
+/// `never`, `once` or the period, as the protocol writes an attention frequency.
+pub fn freq_text(f: AttentionFrequency) -> String {
     match f {
         AttentionFrequency::Never => "never".into(),
         AttentionFrequency::Once => "once".into(),
@@ -246,6 +214,9 @@ impl Guidance {
                 o.alpha_deg.unwrap_or(g.cone.alpha_deg()),
             )?;
         }
+        if let Some(bg) = o.background {
+            g.background = bg;
+        }
         if let Some(b) = &o.blur {
             g.schedule.blur = parse_blur(b)?;
             g.blur_text = b.trim().to_string();
@@ -287,28 +258,46 @@ impl Guidance {
         Ok(())
     }
 
-    /// The wire form.
-    pub fn to_proto(&self) -> pb::GuidanceConfig {
-        pb::GuidanceConfig {
-            preset: self.preset.clone(),
-            attention_freq: freq_text(self.schedule.attention),
-            layer: self.schedule.layer,
-            action_step: self
-                .schedule
-                .action_step
-                .and_then(|s| i64::try_from(s).ok())
-                .unwrap_or(-1),
-            cameras: self.cameras.clone(),
-            fail_mode: match self.fail_mode {
-                FailMode::Open => pb::FailMode::Open as i32,
-                FailMode::Closed => pb::FailMode::Closed as i32,
-            },
-            probe_budget_ms: u32::try_from(self.probe_budget.as_millis()).unwrap_or(u32::MAX),
-            alpha_deg: self.cone.alpha_deg(),
-            z_depth: self.cone.z_depth(),
-            blur: self.blur_text.clone(),
-            background: self.background.iter().map(|&v| u32::from(v)).collect(),
-        }
+    /// The guidance in words, e.g. `preset openvla-libero-spatial: attention every 8 steps
+    /// from layer 20, action at step 80; guided cameras agentview; attention map raw; probe
+    /// fails open after 1000 ms`.
+    pub fn describe(&self) -> String {
+        let s = &self.schedule;
+        let attention = match s.attention {
+            AttentionFrequency::Never => "no attention".to_string(),
+            AttentionFrequency::Once => format!("attention at step 0 from layer {}", s.layer),
+            AttentionFrequency::Every(n) if n.get() == 1 => {
+                format!("attention every step from layer {}", s.layer)
+            }
+            AttentionFrequency::Every(n) => {
+                format!("attention every {n} steps from layer {}", s.layer)
+            }
+        };
+        let action = match s.action_step {
+            Some(i) => format!("action at step {i}"),
+            None => "no action".to_string(),
+        };
+        let blur = match self.blur_text.as_str() {
+            "never" | "" => String::new(),
+            b => format!(", blur {b}"),
+        };
+        let fail = match self.fail_mode {
+            FailMode::Open => "fails open",
+            FailMode::Closed => "fails closed",
+        };
+        format!(
+            "preset {}: {attention}, {action}{blur}; guided cameras {}; attention map {}; probe \
+             {fail} after {} ms",
+            self.preset,
+            if self.cameras.is_empty() { "none".to_string() } else { self.cameras.join(", ") },
+            self.attention_map,
+            self.probe_budget.as_millis()
+        )
+    }
+
+    /// The blur ablation as configured (`never`, `first`, `random:P:SEED`).
+    pub fn blur_text(&self) -> &str {
+        &self.blur_text
     }
 }
 
@@ -352,9 +341,15 @@ mod tests {
         };
         let g2 = g.with(&o, &info).unwrap();
         assert_eq!(g2.schedule.action_step, None);
-        assert_eq!(g2.to_proto().action_step, -1);
-        assert_eq!(g2.to_proto().attention_freq, "once");
-        assert_eq!(g2.to_proto().blur, "random:0.5:3");
+        assert_eq!(freq_text(g2.schedule.attention), "once");
+        assert_eq!(
+            g2.describe(),
+            "preset openvla-libero-goal: attention at step 0 from layer 5, no action, blur \
+             random:0.5:3; guided cameras wrist; attention map raw; probe fails open after 1000 ms"
+        );
+        assert_eq!(g2.blur_text(), "random:0.5:3");
+        let o = Overrides { background: Some([0, 10, 255]), ..Default::default() };
+        assert_eq!(g2.with(&o, &info).unwrap().background, [0, 10, 255]);
     }
 
     #[test]

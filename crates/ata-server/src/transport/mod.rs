@@ -1,0 +1,10 @@
+//! The server's transports, each converting its own wire format to the domain calls of
+//! [`App`](crate::app::App): gRPC (`ata.v1.AtaService`), openpi's websocket, the live view
+//! and the metrics over HTTP.
+
+pub(crate) mod decode;
+pub(crate) mod grpc;
+pub(crate) mod live_view_http;
+pub(crate) mod metrics_http;
+pub(crate) mod openpi;
+pub(crate) mod proto;
