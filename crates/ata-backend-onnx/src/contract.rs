@@ -1,10 +1,15 @@
 //! The ata ONNX contract: what a model's inputs, outputs and `metadata_props` must be, read
 //! and checked once at load time (see the crate README for the full text).
 
-use std::collections::{BTreeMap, BTreeSet};
+mod inputs;
+mod metadata;
+mod outputs;
+
+use std::collections::BTreeMap;
 
 use crate::error::ContractError;
 use crate::state::StateLayout;
+use metadata::Meta;
 
 /// Prefix of a camera's image input: camera `agentview` is fed to `image_agentview`.
 pub const IMAGE_INPUT_PREFIX: &str = "image_";
@@ -166,76 +171,68 @@ pub struct Contract {
     pub warnings: Vec<String>,
 }
 
-struct Meta<'a> {
-    map: &'a BTreeMap<String, String>,
-    used: BTreeSet<String>,
-}
+impl Contract {
+    /// Reads the contract from a model's metadata and checks its inputs and outputs against
+    /// it. Errors name the input, output or metadata key and what was expected.
+    ///
+    /// The parts are read in a fixed order, and the first error found is the one reported: the
+    /// metadata that describes the model as a whole (version, cameras, image layout and
+    /// normalisation, sizes), the inputs (names, images, instruction, state), then the outputs
+    /// (actions, attention). The `ata.*` keys nothing read become warnings.
+    pub fn from_signature(
+        metadata: &BTreeMap<String, String>,
+        inputs: &[TensorInfo],
+        outputs: &[TensorInfo],
+    ) -> Result<Self, ContractError> {
+        let mut meta = Meta::new(metadata);
+        metadata::check_contract_version(&mut meta)?;
+        let name = meta.get("ata.name").map(str::to_string);
+        let version = meta.get("ata.version").map(str::to_string);
+        let cameras = metadata::read_cameras(&mut meta)?;
+        let image_layout = metadata::read_image_layout(&mut meta)?;
+        let (image_mean, image_std) = metadata::read_image_normalization(&mut meta)?;
+        let action_horizon = meta.required_number("ata.action_horizon", 1)?;
+        let action_dim = meta.required_number("ata.action_dim", 1)?;
+        let num_layers = meta.required_number("ata.num_layers", 1)?;
 
-impl<'a> Meta<'a> {
-    fn get(&mut self, key: &str) -> Option<&'a str> {
-        self.used.insert(key.to_string());
-        self.map.get(key).map(|s| s.trim())
-    }
+        inputs::check_input_names(inputs, &cameras)?;
+        for cam in &cameras {
+            inputs::check_image_input(inputs, cam, image_layout)?;
+        }
+        let instruction = inputs::read_instruction_input(&mut meta, inputs)?;
+        let state = inputs::read_state_input(&mut meta, inputs)?;
 
-    fn required(&mut self, key: &str) -> Result<&'a str, ContractError> {
-        self.get(key).ok_or_else(|| {
-            ContractError::new(format!("metadata {key}"), "missing (see the ata ONNX contract)")
+        outputs::check_actions_output(outputs, action_horizon, action_dim)?;
+        let (attention, mut warnings) =
+            outputs::read_attention_output(&mut meta, outputs, num_layers, &cameras)?;
+        warnings.extend(meta.unknown_key_warnings());
+        Ok(Self {
+            name,
+            version,
+            cameras,
+            image_layout,
+            image_mean,
+            image_std,
+            instruction,
+            state,
+            action_horizon,
+            action_dim,
+            num_layers,
+            attention,
+            warnings,
         })
-    }
-
-    fn number(&mut self, key: &str, min: u32) -> Result<Option<u32>, ContractError> {
-        let Some(text) = self.get(key) else { return Ok(None) };
-        match text.parse::<u32>() {
-            Ok(v) if v >= min => Ok(Some(v)),
-            _ => Err(ContractError::new(
-                format!("metadata {key}"),
-                format!("must be an integer >= {min}, got {text:?}"),
-            )),
-        }
-    }
-
-    fn required_number(&mut self, key: &str, min: u32) -> Result<u32, ContractError> {
-        self.required(key)?;
-        self.number(key, min)?.ok_or_else(|| ContractError::new(key, "missing"))
-    }
-
-    /// `ata.camera.<cam>.<key>`, else `ata.<key>`.
-    fn camera_number(&mut self, cam: &str, key: &str, min: u32) -> Result<u32, ContractError> {
-        let specific = format!("ata.camera.{cam}.{key}");
-        if let Some(v) = self.number(&specific, min)? {
-            return Ok(v);
-        }
-        let global = format!("ata.{key}");
-        self.number(&global, min)?.ok_or_else(|| {
-            ContractError::new(
-                format!("metadata {specific}"),
-                format!("missing (nor is {global} set)"),
-            )
-        })
-    }
-
-    fn triple(&mut self, key: &str, default: f32) -> Result<[f32; 3], ContractError> {
-        let Some(text) = self.get(key) else { return Ok([default; 3]) };
-        let bad = || {
-            ContractError::new(
-                format!("metadata {key}"),
-                format!("must be 3 comma-separated finite numbers (R,G,B), got {text:?}"),
-            )
-        };
-        let v: Vec<f32> = text
-            .split(',')
-            .map(|s| s.trim().parse::<f32>())
-            .collect::<Result<_, _>>()
-            .map_err(|_| bad())?;
-        match v.as_slice() {
-            [r, g, b] if v.iter().all(|x| x.is_finite()) => Ok([*r, *g, *b]),
-            _ => Err(bad()),
-        }
     }
 }
 
-fn valid_camera_name(name: &str) -> bool {
-    !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
+/// The input or output called `name`.
+fn find_tensor<'a>(tensors: &'a [TensorInfo], name: &str) -> Option<&'a TensorInfo> {
+    tensors.iter().find(|t| t.name == name)
+}
+
+/// The names of `tensors`, comma-separated (for "the model's inputs are: ...").
+fn tensor_names(tensors: &[TensorInfo]) -> String {
+    let have: Vec<&str> = tensors.iter().map(|t| t.name.as_str()).collect();
+    have.join(", ")
 }
 
 /// Dimension `i` of `shape` must be `want` or dynamic.
@@ -247,6 +244,7 @@ fn static_dim(shape: &[i64], i: usize) -> Option<usize> {
     shape.get(i).and_then(|d| usize::try_from(*d).ok())
 }
 
+/// `t`'s shape, once it is a tensor of one of `dtypes` with one of the ranks `rank`.
 fn tensor<'a>(
     t: &'a TensorInfo,
     kind: &str,
@@ -283,398 +281,6 @@ fn batch_ok(
                 t.describe()
             ),
         ))
-    }
-}
-
-impl Contract {
-    /// Reads the contract from a model's metadata and checks its inputs and outputs against
-    /// it. Errors name the input, output or metadata key and what was expected.
-    pub fn from_signature(
-        metadata: &BTreeMap<String, String>,
-        inputs: &[TensorInfo],
-        outputs: &[TensorInfo],
-    ) -> Result<Self, ContractError> {
-        let mut meta = Meta { map: metadata, used: BTreeSet::new() };
-        match meta.get("ata.contract") {
-            Some(CONTRACT_VERSION) => {}
-            Some(other) => {
-                return Err(ContractError::new(
-                    "metadata ata.contract",
-                    format!(
-                        "version {other:?} is not supported (this build reads {CONTRACT_VERSION:?})"
-                    ),
-                ));
-            }
-            None => {
-                return Err(ContractError::new(
-                    "metadata ata.contract",
-                    format!(
-                        "missing: the model does not declare the ata ONNX contract (set \
-                         metadata_props ata.contract = {CONTRACT_VERSION:?} and the other ata.* keys)"
-                    ),
-                ));
-            }
-        }
-        let name = meta.get("ata.name").map(str::to_string);
-        let version = meta.get("ata.version").map(str::to_string);
-
-        let names: Vec<&str> = meta.required("ata.cameras")?.split(',').map(str::trim).collect();
-        let mut cameras: Vec<CameraContract> = Vec::new();
-        for cam in &names {
-            if !valid_camera_name(cam) {
-                return Err(ContractError::new(
-                    "metadata ata.cameras",
-                    format!("camera name {cam:?} must be non-empty ASCII letters, digits, _ - ."),
-                ));
-            }
-            if cameras.iter().any(|c| c.name == *cam) {
-                return Err(ContractError::new(
-                    "metadata ata.cameras",
-                    format!("{cam:?} is listed twice"),
-                ));
-            }
-            cameras.push(CameraContract {
-                name: cam.to_string(),
-                input: format!("{IMAGE_INPUT_PREFIX}{cam}"),
-                width: meta.camera_number(cam, "image_width", 1)?,
-                height: meta.camera_number(cam, "image_height", 1)?,
-                grid_rows: meta.camera_number(cam, "grid_rows", 1)?,
-                grid_cols: meta.camera_number(cam, "grid_cols", 1)?,
-                token_offset: meta.required_number(&format!("ata.camera.{cam}.token_offset"), 0)?,
-            });
-        }
-        for (i, a) in cameras.iter().enumerate() {
-            for b in &cameras[..i] {
-                if u64::from(a.token_offset) < b.token_end()
-                    && u64::from(b.token_offset) < a.token_end()
-                {
-                    return Err(ContractError::new(
-                        format!("metadata ata.camera.{}.token_offset", a.name),
-                        format!(
-                            "image tokens {}..{} overlap camera {:?}'s {}..{}",
-                            a.token_offset,
-                            a.token_end(),
-                            b.name,
-                            b.token_offset,
-                            b.token_end()
-                        ),
-                    ));
-                }
-            }
-        }
-        let image_layout = match meta.get("ata.image_layout").unwrap_or("nchw") {
-            "nchw" => ImageLayout::Nchw,
-            "nhwc" => ImageLayout::Nhwc,
-            other => {
-                return Err(ContractError::new(
-                    "metadata ata.image_layout",
-                    format!("must be \"nchw\" or \"nhwc\", got {other:?}"),
-                ));
-            }
-        };
-        let image_mean = meta.triple("ata.image_mean", 0.0)?;
-        let image_std = meta.triple("ata.image_std", 1.0)?;
-        if image_std.iter().any(|s| *s <= 0.0) {
-            return Err(ContractError::new("metadata ata.image_std", "every value must be > 0"));
-        }
-        let action_horizon = meta.required_number("ata.action_horizon", 1)?;
-        let action_dim = meta.required_number("ata.action_dim", 1)?;
-        let num_layers = meta.required_number("ata.num_layers", 1)?;
-
-        // Inputs: every camera's image, optionally instruction and state, nothing else.
-        let mut expected: Vec<String> = cameras.iter().map(|c| c.input.clone()).collect();
-        expected.push(INSTRUCTION_INPUT.into());
-        expected.push(STATE_INPUT.into());
-        for t in inputs {
-            if !expected.contains(&t.name) {
-                return Err(ContractError::new(
-                    format!("input {}", t.name),
-                    format!(
-                        "is not part of the contract; the inputs may be: {} (cameras from \
-                         metadata ata.cameras = {:?})",
-                        expected.join(", "),
-                        names.join(",")
-                    ),
-                ));
-            }
-        }
-        let find = |n: &str| inputs.iter().find(|t| t.name == n);
-        for cam in &cameras {
-            let Some(t) = find(&cam.input) else {
-                let have: Vec<&str> = inputs.iter().map(|t| t.name.as_str()).collect();
-                return Err(ContractError::new(
-                    format!("input {}", cam.input),
-                    format!(
-                        "missing: camera {:?} (metadata ata.cameras) needs it; the model's \
-                         inputs are: {}",
-                        cam.name,
-                        have.join(", ")
-                    ),
-                ));
-            };
-            let (w, h) = (cam.width as usize, cam.height as usize);
-            let want = match image_layout {
-                ImageLayout::Nchw => format!("float32 [1, 3, {h}, {w}]"),
-                ImageLayout::Nhwc => format!("float32 [1, {h}, {w}, 3]"),
-            };
-            let shape = tensor(t, "input", &[ElementType::Float32], &[4], &want)?;
-            batch_ok(t, shape, "input", &want)?;
-            let ok = match image_layout {
-                ImageLayout::Nchw => {
-                    dim_ok(shape, 1, 3) && dim_ok(shape, 2, h) && dim_ok(shape, 3, w)
-                }
-                ImageLayout::Nhwc => {
-                    dim_ok(shape, 1, h) && dim_ok(shape, 2, w) && dim_ok(shape, 3, 3)
-                }
-            };
-            if !ok {
-                return Err(ContractError::new(
-                    format!("input {}", t.name),
-                    format!(
-                        "shape must be {want} (metadata: camera {:?} is {w}x{h}, layout {}), got {}",
-                        cam.name,
-                        if image_layout == ImageLayout::Nchw { "nchw" } else { "nhwc" },
-                        t.describe()
-                    ),
-                ));
-            }
-        }
-
-        let instruction_meta = meta.get("ata.instruction");
-        let instruction = match (find(INSTRUCTION_INPUT), instruction_meta) {
-            (None, None) => None,
-            (None, Some(_)) => {
-                return Err(ContractError::new(
-                    "metadata ata.instruction",
-                    format!("is set but the model has no input {INSTRUCTION_INPUT:?}"),
-                ));
-            }
-            (Some(_), None) => {
-                return Err(ContractError::new(
-                    "metadata ata.instruction",
-                    format!(
-                        "missing: the model has an input {INSTRUCTION_INPUT:?}; set it to \
-                         \"bytes\" or \"embedding:<state.extra key>\""
-                    ),
-                ));
-            }
-            (Some(t), Some(kind)) => Some(Self::instruction(&mut meta, t, kind)?),
-        };
-
-        let state = match (find(STATE_INPUT), meta.get("ata.state_layout")) {
-            (None, None) => None,
-            (None, Some(_)) => {
-                return Err(ContractError::new(
-                    "metadata ata.state_layout",
-                    format!("is set but the model has no input {STATE_INPUT:?}"),
-                ));
-            }
-            (Some(_), None) => {
-                return Err(ContractError::new(
-                    "metadata ata.state_layout",
-                    format!("missing: the model has an input {STATE_INPUT:?}"),
-                ));
-            }
-            (Some(t), Some(text)) => {
-                let layout = StateLayout::parse(text)
-                    .map_err(|reason| ContractError::new("metadata ata.state_layout", reason))?;
-                let want = match layout.fixed_len() {
-                    Some(n) => format!("float32 [1, {n}]"),
-                    None => "float32 [1, n]".to_string(),
-                };
-                let shape = tensor(t, "input", &[ElementType::Float32], &[2], &want)?;
-                batch_ok(t, shape, "input", &want)?;
-                let dim = static_dim(shape, 1);
-                if let (Some(d), Some(n)) = (dim, layout.fixed_len())
-                    && d != n
-                {
-                    return Err(ContractError::new(
-                        format!("input {STATE_INPUT}"),
-                        format!(
-                            "has {d} values but metadata ata.state_layout = {text:?} makes {n}"
-                        ),
-                    ));
-                }
-                Some((layout, dim))
-            }
-        };
-
-        let Some(actions) = outputs.iter().find(|t| t.name == ACTIONS_OUTPUT) else {
-            let have: Vec<&str> = outputs.iter().map(|t| t.name.as_str()).collect();
-            return Err(ContractError::new(
-                format!("output {ACTIONS_OUTPUT}"),
-                format!("missing; the model's outputs are: {}", have.join(", ")),
-            ));
-        };
-        let (ah, ad) = (action_horizon as usize, action_dim as usize);
-        let want = format!("float32 [1, {ah}, {ad}] or [{ah}, {ad}]");
-        let shape = tensor(actions, "output", &[ElementType::Float32], &[2, 3], &want)?;
-        let lead = shape.len() - 2;
-        if (lead == 1 && !dim_ok(shape, 0, 1))
-            || !dim_ok(shape, lead, ah)
-            || !dim_ok(shape, lead + 1, ad)
-        {
-            return Err(ContractError::new(
-                format!("output {ACTIONS_OUTPUT}"),
-                format!(
-                    "shape must be {want} (metadata ata.action_horizon = {ah}, ata.action_dim = \
-                     {ad}), got {}",
-                    actions.describe()
-                ),
-            ));
-        }
-
-        let layers_meta = meta.get("ata.attention_layers");
-        let mut warnings = Vec::new();
-        let attention = match outputs.iter().find(|t| t.name == ATTENTION_OUTPUT) {
-            None => {
-                if layers_meta.is_some() {
-                    warnings.push(format!(
-                        "metadata ata.attention_layers is set but the model has no output \
-                         {ATTENTION_OUTPUT:?}: the attention probe is unsupported"
-                    ));
-                }
-                None
-            }
-            Some(t) => Some(Self::attention(t, layers_meta, num_layers, &cameras)?),
-        };
-
-        for key in metadata.keys() {
-            if key.starts_with("ata.") && !meta.used.contains(key) {
-                warnings.push(format!("metadata {key} is not part of the contract (typo?)"));
-            }
-        }
-        Ok(Self {
-            name,
-            version,
-            cameras,
-            image_layout,
-            image_mean,
-            image_std,
-            instruction,
-            state,
-            action_horizon,
-            action_dim,
-            num_layers,
-            attention,
-            warnings,
-        })
-    }
-
-    fn instruction(
-        meta: &mut Meta<'_>,
-        t: &TensorInfo,
-        kind: &str,
-    ) -> Result<InstructionEncoding, ContractError> {
-        let tokens_meta = meta.number("ata.instruction_tokens", 1)?;
-        if kind == "bytes" {
-            let want = "int64 (or int32) [1, tokens]";
-            let shape = tensor(t, "input", &[ElementType::Int64, ElementType::Int32], &[2], want)?;
-            batch_ok(t, shape, "input", want)?;
-            let tokens = match (static_dim(shape, 1), tokens_meta) {
-                (Some(d), Some(m)) if d != m as usize => {
-                    return Err(ContractError::new(
-                        format!("input {INSTRUCTION_INPUT}"),
-                        format!("has {d} tokens but metadata ata.instruction_tokens = {m}"),
-                    ));
-                }
-                (Some(d), _) if d > 0 => d,
-                (_, Some(m)) => m as usize,
-                _ => {
-                    return Err(ContractError::new(
-                        "metadata ata.instruction_tokens",
-                        format!(
-                            "missing: input {INSTRUCTION_INPUT}'s token dimension is dynamic, so \
-                             the metadata must give the length"
-                        ),
-                    ));
-                }
-            };
-            return Ok(InstructionEncoding::Bytes { tokens, int32: t.dtype == ElementType::Int32 });
-        }
-        if let Some(key) = kind.strip_prefix("embedding:") {
-            let key = key.trim();
-            if key.is_empty() {
-                return Err(ContractError::new(
-                    "metadata ata.instruction",
-                    "embedding: needs a key",
-                ));
-            }
-            let want = "float32 [1, dim]";
-            let shape = tensor(t, "input", &[ElementType::Float32], &[2], want)?;
-            batch_ok(t, shape, "input", want)?;
-            return Ok(InstructionEncoding::Embedding {
-                key: key.to_string(),
-                dim: static_dim(shape, 1),
-            });
-        }
-        Err(ContractError::new(
-            "metadata ata.instruction",
-            format!("must be \"bytes\" or \"embedding:<state.extra key>\", got {kind:?}"),
-        ))
-    }
-
-    fn attention(
-        t: &TensorInfo,
-        layers_meta: Option<&str>,
-        num_layers: u32,
-        cameras: &[CameraContract],
-    ) -> Result<AttentionContract, ContractError> {
-        let layers: Vec<u32> = match layers_meta {
-            None => (0..num_layers).collect(),
-            Some(text) => {
-                let mut v = Vec::new();
-                for part in text.split(',') {
-                    let l = part.trim().parse::<u32>().ok().filter(|l| *l < num_layers).ok_or_else(|| {
-                        ContractError::new(
-                            "metadata ata.attention_layers",
-                            format!(
-                                "{part:?} is not a layer index below ata.num_layers = {num_layers}"
-                            ),
-                        )
-                    })?;
-                    if v.contains(&l) {
-                        return Err(ContractError::new(
-                            "metadata ata.attention_layers",
-                            format!("layer {l} is listed twice"),
-                        ));
-                    }
-                    v.push(l);
-                }
-                v
-            }
-        };
-        let want = format!("float32 [1, {}, heads, sequence]", layers.len());
-        let shape = tensor(t, "output", &[ElementType::Float32], &[4], &want)?;
-        if !dim_ok(shape, 0, 1) || !dim_ok(shape, 1, layers.len()) || shape[2] == 0 {
-            return Err(ContractError::new(
-                format!("output {ATTENTION_OUTPUT}"),
-                format!(
-                    "shape must be {want} ({} exported layers: metadata ata.attention_layers, \
-                     default all ata.num_layers), got {}",
-                    layers.len(),
-                    t.describe()
-                ),
-            ));
-        }
-        let seq_len = static_dim(shape, 3);
-        if let Some(s) = seq_len {
-            for c in cameras {
-                if c.token_end() > s as u64 {
-                    return Err(ContractError::new(
-                        format!("metadata ata.camera.{}.token_offset", c.name),
-                        format!(
-                            "camera {:?}'s image tokens {}..{} run past output {ATTENTION_OUTPUT}'s \
-                             sequence of {s}",
-                            c.name,
-                            c.token_offset,
-                            c.token_end()
-                        ),
-                    ));
-                }
-            }
-        }
-        Ok(AttentionContract { layers, heads: static_dim(shape, 2), seq_len })
     }
 }
 
