@@ -142,6 +142,10 @@ def check_page(s: Server, cdp: DevTools, errors: list[BaseException]) -> None:
     assert step_after > step_before, (step_before, step_after)
     counters = cdp.eval("document.querySelector('.counters').textContent")
     assert "attention: " in counters and "action: 1" in counters, counters
+    task = cdp.eval("document.querySelector('.task').textContent")
+    guidance = cdp.eval("document.querySelector('.guidance').textContent")
+    assert "pick up the red cube" in task, task
+    assert guidance.startswith("guidance: preset ") and "Schedule {" not in guidance, guidance
     shot = cdp.call("Page.captureScreenshot", format="png")
     png = base64.b64decode(shot["data"])
     out = os.environ.get("ATA_LIVE_VIEW_SCREENSHOT")

@@ -63,9 +63,16 @@ def test_json_and_png_follow_the_episode(serve: Callable[..., Server]) -> None:
                 ep.act(**obs.kwargs())
             (snap,) = episodes(s)
             assert snap["step"] == 4 and snap["seq"] == 5
-            assert snap["counters"] == {"steps": 5, "guided_steps": 4, "attention_steps": 3,
-                                        "action_steps": 1, "fail_open": 0, "errors": 0}
+            counters = dict(snap["counters"])
+            # The episode's own guidance, in words (not a Rust Debug string), and its task.
+            guidance = counters.pop("guidance")
+            assert guidance.startswith("preset ") and "attention every" in guidance, guidance
+            assert "Schedule {" not in guidance and snap["instruction"] == "pick up the red cube"
+            assert counters.pop("applied_steps") == {"attention": 3, "action": 1}
+            assert counters == {"steps": 5, "guided_steps": 4, "attention_steps": 3,
+                                "action_steps": 1, "fail_open": 0, "errors": 0}
             assert snap["last"]["attention_scheduled"] and not snap["last"]["action_scheduled"]
+            assert snap["last"]["scheduled"] == ["attention"]
             (cam,) = snap["cameras"]
             assert (cam["name"], cam["width"], cam["height"]) == ("agentview", 224, 224)
             assert (cam["frame_step"], cam["attention_step"], cam["action_step"],
