@@ -63,7 +63,7 @@ fi
 # scripts/setup.sh --torch).  lerobot pins its own torch and transformers, so each gets a venv
 # beside .venv, ~8 GB and 5-7 min from PyPI each (too slow for every CI run; scripts/test.sh runs
 # their tests where they exist; docs/adapters.md):
-#   .venv-lerobot     CPython 3.11 (this machine's) + lerobot 0.4.4, the newest for 3.11
+#   .venv-lerobot     CPython 3.11 (the system python3) + lerobot 0.4.4, the newest for 3.11
 #                     (torch < 2.11, transformers 4.57): SmolVLA, and the probe on transformers 4.x;
 #   .venv-lerobot312  CPython 3.12 (pyenv's 3.12.1) + lerobot 0.6.1 (torch < 2.12, transformers
 #                     5.5): SmolVLA, pi0, pi0.5, pi0-FAST -- 0.4.4's pi policies need LeRobot's transformers

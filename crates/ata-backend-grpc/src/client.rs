@@ -18,8 +18,8 @@ type PlainTransport = hyper_util::client::legacy::Client<HttpConnector, tonic::b
 /// The transport under the generated client: hyper's pooled client for plaintext TCP, a tonic
 /// channel for TLS (rustls over [`crate::net::Connector`]) and for Unix-domain sockets
 /// ([`crate::net::UnixConnector`]).
-// The plaintext client is the hot path and was this size before; boxing it would add an
-// indirection per call for no gain.
+// The plaintext client is the hot path: boxing it would add an indirection per call to save
+// stack space on a value that lives once per backend.
 #[allow(clippy::large_enum_variant)]
 #[derive(Clone)]
 enum Transport {

@@ -115,8 +115,8 @@ mod tests {
 
     #[test]
     fn holds_the_real_device_when_this_process_may() {
-        // Root on Linux (CI's containers, this VM): the kernel must then report the limit in
-        // force. Elsewhere the request is refused with the error above.
+        // As root on Linux (CI's containers) the kernel must then report the limit in force;
+        // elsewhere the request is refused with the error above.
         match CpuWakeupLatency::hold(0) {
             Ok(held) => assert_eq!(held.in_force_us().unwrap(), 0),
             Err(e) => assert!(e.to_string().contains(CPU_LATENCY_DEVICE), "{e}"),
