@@ -9,6 +9,8 @@
 //!   reconnection and retries of the gRPC backend.
 //! - [`serve_backend_ipc`]: serves any `Backend` (how `ata mock-backend --ipc` runs), with the
 //!   gRPC adapter's validation and error codes.
+//! - [`serve_frames`]: the same framing for another service ([`FrameService`]; the
+//!   middleware serves controllers' `ata.v1.AtaService` with it, handshake `ATACTL`).
 
 mod client;
 mod server;
@@ -16,7 +18,7 @@ mod stream;
 pub mod wire;
 
 pub use client::{IpcBackend, ipc_path};
-pub use server::serve_backend_ipc;
+pub use server::{FrameService, decode, serve_backend_ipc, serve_frames};
 
 #[cfg(test)]
 mod tests;

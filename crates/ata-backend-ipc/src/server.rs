@@ -1,4 +1,5 @@
-//! Serves any [`Backend`] over the ata IPC protocol on a Unix-domain socket.
+//! Serves any [`Backend`] over the ata IPC protocol on a Unix-domain socket, and any other
+//! [`FrameService`] over the same framing (the middleware's controller-facing socket).
 
 use std::future::Future;
 use std::io;
@@ -23,6 +24,19 @@ use crate::wire::{self, Header, MAGIC, Method};
 /// How long a new connection may take to send the handshake.
 const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
 
+/// Answers the calls of one IPC protocol: each frame's method byte and body, within the
+/// deadline the frame carries.
+#[async_trait::async_trait]
+pub trait FrameService: Send + Sync + 'static {
+    /// The reply body of one call, or its status. `deadline` is the caller's, from the frame.
+    async fn call(
+        &self,
+        method: u8,
+        body: Bytes,
+        deadline: Option<Duration>,
+    ) -> Result<Bytes, Status>;
+}
+
 /// Serves `backend` on `listener` (bound with `ata_backend_grpc::net::bind_unix`) until
 /// `shutdown` resolves; then stops reading new calls, finishes the calls already read and
 /// removes the socket file. Observations are validated as by the gRPC adapter
@@ -33,8 +47,22 @@ pub async fn serve_backend_ipc(
     limits: DecodeLimits,
     shutdown: impl Future<Output = ()> + Send,
 ) -> io::Result<()> {
+    let service = Arc::new(BackendFrames(BackendService::new(backend, limits)));
+    serve_frames(listener, MAGIC, service, DEFAULT_MAX_MESSAGE_BYTES, shutdown).await
+}
+
+/// Serves `service` on `listener` with the handshake `magic` until `shutdown` resolves, as
+/// [`serve_backend_ipc`] does; bodies over `max_message_bytes` are refused
+/// (RESOURCE_EXHAUSTED) without closing the connection.
+pub async fn serve_frames(
+    listener: tokio::net::UnixListener,
+    magic: [u8; 8],
+    service: Arc<dyn FrameService>,
+    max_message_bytes: usize,
+    shutdown: impl Future<Output = ()> + Send,
+) -> io::Result<()> {
     let path = listener.local_addr().ok().and_then(|a| a.as_pathname().map(|p| p.to_path_buf()));
-    let service = Arc::new(BackendService::new(backend, limits));
+    let protocol = Protocol { magic, max_message_bytes };
     let (stop, stopped) = watch::channel(false);
     // Every connection and call holds a clone; `recv` returns `None` once all are done.
     let (alive, mut all_done) = mpsc::channel::<()>(1);
@@ -53,6 +81,7 @@ pub async fn serve_backend_ipc(
                     };
                     let connection = serve_connection(
                         stream,
+                        protocol,
                         Arc::clone(&service),
                         stopped.clone(),
                         alive.clone(),
@@ -91,20 +120,24 @@ fn is_transient(e: &io::Error) -> bool {
 /// concurrent call), so a call runs in the task that read it.
 async fn serve_connection(
     mut stream: IpcStream,
-    service: Arc<BackendService>,
+    protocol: Protocol,
+    service: Arc<dyn FrameService>,
     mut stopped: watch::Receiver<bool>,
     alive: mpsc::Sender<()>,
 ) {
-    let mut hello = [0u8; MAGIC.len()];
+    let mut hello = [0u8; 8];
     match tokio::time::timeout(HANDSHAKE_TIMEOUT, stream.read_exact(&mut hello)).await {
-        Ok(Ok(_)) if hello == MAGIC => {}
+        Ok(Ok(_)) if hello == protocol.magic => {}
         Ok(Ok(_)) => {
-            tracing::warn!(got = ?hello, "ipc: not an ata IPC v1 client; closing");
+            tracing::warn!(
+                got = ?hello, want = ?protocol.magic,
+                "ipc: the client speaks another protocol; closing"
+            );
             return;
         }
         Ok(Err(_)) | Err(_) => return,
     }
-    if stream.write_all([&MAGIC]).await.is_err() {
+    if stream.write_all([&protocol.magic]).await.is_err() {
         return;
     }
     loop {
@@ -113,7 +146,7 @@ async fn serve_connection(
         let call = tokio::select! {
             biased;
             _ = stopped.wait_for(|s| *s) => break,
-            call = read_call(&mut stream) => call,
+            call = read_call(&mut stream, protocol.max_message_bytes) => call,
         };
         let (header, body) = match call {
             Ok(Some(call)) => call,
@@ -126,7 +159,10 @@ async fn serve_connection(
         let answer = match body {
             Ok(body) => {
                 // A panic in the backend becomes INTERNAL for this call, not a lost connection.
-                let call = AssertUnwindSafe(dispatch(&service, header, body)).catch_unwind();
+                let deadline = (header.timeout_us > 0)
+                    .then(|| Duration::from_micros(u64::from(header.timeout_us)));
+                let call =
+                    AssertUnwindSafe(service.call(header.method, body, deadline)).catch_unwind();
                 call.await.unwrap_or_else(|_| {
                     Err(Status::internal("the backend panicked while serving the call"))
                 })
@@ -141,14 +177,17 @@ async fn serve_connection(
 }
 
 /// The next call's header and body (or why its body is refused); `None` at a clean end.
-async fn read_call(stream: &mut IpcStream) -> io::Result<Option<(Header, Result<Bytes, Status>)>> {
+async fn read_call(
+    stream: &mut IpcStream,
+    max_message_bytes: usize,
+) -> io::Result<Option<(Header, Result<Bytes, Status>)>> {
     let Some(header) = wire::read_header(stream).await? else {
         return Ok(None);
     };
-    if header.len as usize > DEFAULT_MAX_MESSAGE_BYTES {
+    if header.len as usize > max_message_bytes {
         wire::skip_body(stream, header.len).await?;
         let refused = Status::resource_exhausted(format!(
-            "request: {} bytes, over the server's {DEFAULT_MAX_MESSAGE_BYTES}-byte message limit",
+            "request: {} bytes, over the server's {max_message_bytes}-byte message limit",
             header.len
         ));
         return Ok(Some((header, Err(refused))));
@@ -156,13 +195,37 @@ async fn read_call(stream: &mut IpcStream) -> io::Result<Option<(Header, Result<
     Ok(Some((header, Ok(stream.read_body(header.len as usize).await?))))
 }
 
-/// Runs one call on the gRPC adapter, so validation and error mapping are the gRPC server's.
-async fn dispatch(service: &BackendService, header: Header, body: Bytes) -> Result<Bytes, Status> {
-    let method = Method::from_byte(header.method).ok_or_else(|| {
-        Status::unimplemented(format!("method: unknown method byte {}", header.method))
-    })?;
-    let deadline =
-        (header.timeout_us > 0).then(|| Duration::from_micros(u64::from(header.timeout_us)));
+/// The handshake and message limit of one protocol on the framing.
+#[derive(Clone, Copy)]
+struct Protocol {
+    magic: [u8; 8],
+    max_message_bytes: usize,
+}
+
+/// `PolicyBackend` on the framing: each call runs on the gRPC adapter, so validation and error
+/// mapping are the gRPC server's.
+struct BackendFrames(BackendService);
+
+#[async_trait::async_trait]
+impl FrameService for BackendFrames {
+    async fn call(
+        &self,
+        method: u8,
+        body: Bytes,
+        deadline: Option<Duration>,
+    ) -> Result<Bytes, Status> {
+        dispatch(&self.0, method, body, deadline).await
+    }
+}
+
+async fn dispatch(
+    service: &BackendService,
+    method: u8,
+    body: Bytes,
+    deadline: Option<Duration>,
+) -> Result<Bytes, Status> {
+    let method = Method::from_byte(method)
+        .ok_or_else(|| Status::unimplemented(format!("method: unknown method byte {method}")))?;
     let call = async {
         match method {
             Method::Info => {
@@ -193,7 +256,11 @@ async fn dispatch(service: &BackendService, header: Header, body: Bytes) -> Resu
     }
 }
 
-fn decode<M: Message + Default + ata_proto::codec::WireLimits>(body: Bytes) -> Result<M, Status> {
+/// `body` as the request message `M`: its wire limits checked, then decoded; errors are the
+/// protocol's INVALID_ARGUMENT.
+pub fn decode<M: Message + Default + ata_proto::codec::WireLimits>(
+    body: Bytes,
+) -> Result<M, Status> {
     M::check_wire(&body)?;
     M::decode(body)
         .map_err(|e| Status::invalid_argument(format!("request: malformed protobuf: {e}")))

@@ -222,6 +222,10 @@ pub struct Config {
     /// Live view HTTP listen address (`/` page, `/api/episodes` JSON, PNG frames and masks);
     /// `off` or empty disables it (the default: no snapshot is kept then).
     pub view_listen: String,
+    /// Controllers on this host: `ata.v1.AtaService` over ata's IPC framing on a Unix socket
+    /// at this path (`ipc:///path` or `/path`; `proto/ata/v1/IPC.md`); `off` or empty
+    /// disables it (the default). The socket file is made owner-only (0600).
+    pub ipc_listen: String,
     /// openpi websocket protocol (`listen`, key preset, camera/state mapping, calibration).
     pub openpi: ata_openpi::OpenpiConfig,
 }
@@ -259,6 +263,7 @@ impl Default for Config {
             onnx: OnnxSection::default(),
             pool: PoolSection::default(),
             view_listen: "off".into(),
+            ipc_listen: "off".into(),
             openpi: ata_openpi::OpenpiConfig::default(),
         }
     }
@@ -375,6 +380,10 @@ pub struct ServeArgs {
     /// a value: 127.0.0.1:8000 (openpi's port).
     #[arg(long, env = "ATA_OPENPI_LISTEN", num_args = 0..=1, default_missing_value = "127.0.0.1:8000")]
     pub openpi_listen: Option<String>,
+    /// Also serve controllers on this host over ata's IPC framing on a Unix socket at this
+    /// path (`ipc:///path` or `/path`; `off` disables): the same calls as gRPC, without HTTP/2.
+    #[arg(long, env = "ATA_IPC_LISTEN")]
+    pub ipc_listen: Option<String>,
     /// openpi observation key preset: `libero`, `droid`, `aloha` or `none`.
     #[arg(long, env = "ATA_OPENPI_PRESET")]
     pub openpi_preset: Option<String>,
@@ -411,7 +420,7 @@ impl Config {
             backend_tls_cert => backend_tls_cert, backend_tls_key => backend_tls_key,
             worker_threads => worker_threads, cpu_wakeup_latency_us => cpu_wakeup_latency_us);
         set!(view_listen => view_listen, openpi_listen => openpi.listen,
-            openpi_preset => openpi.preset);
+            openpi_preset => openpi.preset, ipc_listen => ipc_listen);
         if args.backend.is_some() {
             // A backend named by flag / ATA_BACKEND replaces the file's pool.
             c.backends.clear();
@@ -506,6 +515,7 @@ impl Config {
         self.metrics_addr()?;
         self.view_addr()?;
         self.openpi_addr()?;
+        self.ipc_path()?;
         ata_openpi::Mapper::new(&self.openpi).map_err(anyhow::Error::msg)?;
         Ok(())
     }
@@ -513,6 +523,21 @@ impl Config {
     /// The live view address, or `None` when disabled.
     pub fn view_addr(&self) -> anyhow::Result<Option<SocketAddr>> {
         optional_addr("view_listen", &self.view_listen)
+    }
+
+    /// The controller IPC socket's path, or `None` when disabled.
+    pub fn ipc_path(&self) -> anyhow::Result<Option<PathBuf>> {
+        let text = self.ipc_listen.trim();
+        if matches!(text, "" | "off" | "none") {
+            return Ok(None);
+        }
+        let path = text.strip_prefix("ipc://").unwrap_or(text);
+        if !path.starts_with('/') {
+            bail!(
+                "ipc_listen: must be `off`, `ipc:///absolute/path` or `/absolute/path`, got {text:?}"
+            );
+        }
+        Ok(Some(PathBuf::from(path)))
     }
 
     /// The openpi websocket address, or `None` when disabled.

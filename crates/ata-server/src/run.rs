@@ -26,6 +26,7 @@ use crate::pipeline::Pipeline;
 use crate::shutdown::{shutdown_signal, until_true};
 use crate::transport::decode::Decoder;
 use crate::transport::grpc::AtaServiceImpl;
+use crate::transport::ipc::start_ipc;
 use crate::transport::live_view_http::start_live_view;
 use crate::transport::metrics_http::serve_metrics;
 use crate::transport::openpi::start_openpi;
@@ -44,6 +45,8 @@ pub struct RunningServer {
     pub openpi_addr: Option<SocketAddr>,
     /// The live view address, when enabled (`view_listen`).
     pub view_addr: Option<SocketAddr>,
+    /// The controller IPC socket, when enabled (`ipc_listen`).
+    pub ipc_path: Option<std::path::PathBuf>,
     shutdown: watch::Sender<bool>,
     task: JoinHandle<anyhow::Result<()>>,
 }
@@ -297,10 +300,12 @@ async fn start_with_collectors(
         .register_encoded_file_descriptor_set(ata_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
-    let service =
-        AtaServiceServer::new(AtaServiceImpl::new(Arc::clone(&app), decoder, max_in_flight))
-            .max_decoding_message_size(max_message)
-            .max_encoding_message_size(max_message);
+    let handler = AtaServiceImpl::new(Arc::clone(&app), decoder, max_in_flight);
+    let ipc_path =
+        start_ipc(app.config.ipc_path()?, handler.clone(), max_message, shutdown_rx.clone())?;
+    let service = AtaServiceServer::new(handler)
+        .max_decoding_message_size(max_message)
+        .max_encoding_message_size(max_message);
     use tonic::service::interceptor::InterceptedService;
     let mut builder = server_builder();
     if let Some(tls) = tls {
@@ -333,7 +338,15 @@ async fn start_with_collectors(
     });
     let kernels = ata_guidance::KernelPath::current();
     tracing::info!(%addr, metrics = ?metrics_addr, %kernels, "ata middleware listening");
-    Ok(RunningServer { addr, metrics_addr, openpi_addr, view_addr, shutdown: shutdown_tx, task })
+    Ok(RunningServer {
+        addr,
+        metrics_addr,
+        openpi_addr,
+        view_addr,
+        ipc_path,
+        shutdown: shutdown_tx,
+        task,
+    })
 }
 
 fn read_pem(path: &std::path::Path, key: &str) -> anyhow::Result<Vec<u8>> {
@@ -444,6 +457,9 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
         }
         if let Some(a) = server.view_addr {
             say(format!("live view on http://{a}/"));
+        }
+        if let Some(p) = &server.ipc_path {
+            say(format!("controller ipc on ipc://{}", p.display()));
         }
         shutdown_signal().await;
         tracing::info!("signal received: draining in-flight calls");

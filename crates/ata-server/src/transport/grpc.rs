@@ -61,7 +61,7 @@ impl AtaServiceImpl {
     }
 
     /// Opens an episode; its `Started` event.
-    fn start(
+    pub(crate) fn start(
         &self,
         r: &pb::StartEpisodeRequest,
     ) -> Result<(Arc<Session>, pb::StartEpisodeResponse), ServeError> {
@@ -73,6 +73,33 @@ impl AtaServiceImpl {
             guidance: Some(guidance_to_proto(&s.guidance)),
         };
         Ok((s, started))
+    }
+
+    /// A unary `Act` (gRPC or IPC): admitted under `max_in_flight`, answered by `deadline`.
+    pub(crate) async fn act_within(
+        &self,
+        r: pb::ActRequest,
+        deadline: Option<(Instant, Duration)>,
+    ) -> Result<pb::ActResponse, ServeError> {
+        let _permit = self.admit()?;
+        bounded(deadline, self.act_once(r, None)).await
+    }
+
+    /// `Describe`'s reply.
+    pub(crate) fn describe_reply(&self) -> Result<pb::DescribeResponse, ServeError> {
+        self.app.describe().map(|d| description_to_proto(&d))
+    }
+
+    /// `EndEpisode`'s reply.
+    pub(crate) fn end_reply(&self, id: &str) -> Result<pb::EndEpisodeResponse, ServeError> {
+        self.app
+            .end_episode(id)
+            .map(|summary| pb::EndEpisodeResponse { summary: Some(summary_to_proto(&summary, id)) })
+    }
+
+    /// The app's metrics.
+    pub(crate) fn metrics(&self) -> &crate::metrics::Metrics {
+        &self.app.metrics
     }
 
     /// One `Act` (unary, or a stream's step in `open`).
@@ -107,7 +134,7 @@ impl AtaService for AtaServiceImpl {
         &self,
         _request: Request<pb::DescribeRequest>,
     ) -> Result<Response<pb::DescribeResponse>, Status> {
-        self.finish("Describe", self.app.describe().map(|d| description_to_proto(&d)))
+        self.finish("Describe", self.describe_reply())
     }
 
     async fn start_episode(
@@ -126,10 +153,7 @@ impl AtaService for AtaServiceImpl {
         let episode = ata_backend_core::clip(&r.episode_id);
         let span = tracing::info_span!("act", %episode, step = ?r.step);
         let start = Instant::now();
-        let result = match self.admit() {
-            Ok(_permit) => bounded(deadline, self.act_once(r, None)).instrument(span.clone()).await,
-            Err(e) => Err(e),
-        };
+        let result = self.act_within(r, deadline).instrument(span.clone()).await;
         span.in_scope(|| {
             tracing::debug!(
                 ok = result.is_ok(),
@@ -159,11 +183,7 @@ impl AtaService for AtaServiceImpl {
         &self,
         request: Request<pb::EndEpisodeRequest>,
     ) -> Result<Response<pb::EndEpisodeResponse>, Status> {
-        let id = &request.get_ref().episode_id;
-        let result = self.app.end_episode(id).map(|summary| pb::EndEpisodeResponse {
-            summary: Some(summary_to_proto(&summary, id)),
-        });
-        self.finish("EndEpisode", result)
+        self.finish("EndEpisode", self.end_reply(&request.get_ref().episode_id))
     }
 }
 
@@ -173,9 +193,13 @@ impl AtaService for AtaServiceImpl {
 /// still running at the full timeout into CANCELLED "Timeout expired".
 fn call_deadline(metadata: &tonic::metadata::MetadataMap) -> Option<(Instant, Duration)> {
     let value = metadata.get("grpc-timeout")?.to_str().ok()?;
-    let timeout = ata_backend_grpc::deadline::parse_grpc_timeout(value)?;
+    Some(deadline_after(ata_backend_grpc::deadline::parse_grpc_timeout(value)?))
+}
+
+/// When a call with `timeout` must be answered (see [`call_deadline`]), and the timeout.
+pub(crate) fn deadline_after(timeout: Duration) -> (Instant, Duration) {
     let margin = (timeout / 20).clamp(Duration::from_millis(1), Duration::from_millis(25));
-    Some((Instant::now() + timeout.saturating_sub(margin.min(timeout / 2)), timeout))
+    (Instant::now() + timeout.saturating_sub(margin.min(timeout / 2)), timeout)
 }
 
 /// Runs `call` within the caller's deadline: backend calls see it (remote ones send the time
