@@ -773,6 +773,11 @@ mod tests {
         assert!(c.validate().unwrap_err().to_string().contains("tls_key"));
         c = Config { max_cameras: 0, ..Config::default() };
         assert!(c.validate().is_err());
+        c = Config { ipc_listen: "ata.sock".into(), ..Config::default() };
+        assert!(c.validate().unwrap_err().to_string().starts_with("ipc_listen: must be"));
+        c = Config { ipc_listen: "ipc:///run/ata.sock".into(), ..Config::default() };
+        assert_eq!(c.ipc_path().unwrap(), Some("/run/ata.sock".into()));
+        assert_eq!(Config::default().ipc_path().unwrap(), None);
         assert!(Config::default().validate().is_ok());
     }
 }
