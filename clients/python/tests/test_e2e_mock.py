@@ -52,6 +52,7 @@ def check_step(
     assert rep.step == t
     assert rep.attention_scheduled == attention, f"step {t}"
     assert rep.action_scheduled == action, f"step {t}"
+    assert rep.scheduled == tuple(n for n, on in (("attention", attention), ("action", action)) if on), f"step {t}"
     expected = []
     if attention:
         expected.append((Strategy.ATTENTION, "agentview", Outcome.APPLIED))
@@ -99,6 +100,8 @@ def test_describe(client: AtaClient, py_mock: Any) -> None:
         50,
     )
     assert d.default_guidance.cameras == ("agentview",) and d.default_guidance.fail_mode is FailMode.OPEN
+    g = d.default_guidance  # the server-side settings, at their defaults
+    assert (g.attention_map, g.tool_axis, g.per_head) == ("raw", (0.0, 0.0, 1.0), False)
     assert d.limits.max_pixels > 0 and d.limits.max_episodes > 0 and d.server_version
     assert client.health() and client.health("ata.v1.AtaService")
 
@@ -138,6 +141,7 @@ def test_unary_episode(client: AtaClient, py_mock: Any) -> None:
     s = ep.summary
     assert s is not None and s.episode_id == ep.id
     assert (s.steps, s.attention_steps, s.action_steps, s.guided_steps, s.errors, s.fail_open) == (8, 3, 1, 4, 0, 0)
+    assert s.strategy_steps == {"attention": 3, "action": 1} and list(s.strategy_steps) == ["attention", "action"]
     assert s.total_timings.total_us > 0 and s.total_timings.predict_us > 0 and s.total_timings.probe_us > 0
     with pytest.raises(NotFoundError, match="unknown episode"):
         client.end_episode(ep.id)  # closed on leaving the block
@@ -173,8 +177,28 @@ def test_stream_episode(client: AtaClient, py_mock: Any) -> None:
     s = st.summary
     assert s is not None and s.episode_id == st.id
     assert (s.steps, s.attention_steps, s.action_steps, s.errors) == (6, 2, 1, 1)
+    assert s.strategy_steps == {"attention": 2, "action": 1}
     with pytest.raises(NotFoundError):
         client.end_episode(st.id)
+
+
+def test_background_override(client: AtaClient, py_mock: Any) -> None:
+    """``background=(r, g, b)`` reaches the server: echoed in the guidance, and the masked-out
+    patches of the guided frame are pulled towards it."""
+    policy = py_mock[0]
+    with client.episode(**OVERRIDES, background=(0, 10, 255)) as ep:
+        assert ep.guidance.background == (0, 10, 255)
+        images, state, cams = step_inputs(0)
+        res = ep.act(images, "pick up the red block", state, cams)
+        assert res.guidance.scheduled == ("attention",) and res.guidance.applied(Strategy.ATTENTION, "agentview")
+        seen = policy.received_predict[-1].observation.image("agentview").astype(np.float64)
+        # patch (15, 0), far from the attention peak: mask ~0.38 there, so green (~250 in the frame)
+        # drops to ~100 towards 10 and blue rises to ~190 towards 255 (~175 and ~115 with grey 128)
+        far = seen[15 * 14 : 16 * 14, 0:14]
+        assert far[..., 1].mean() < 140 and far[..., 2].mean() > 150, far.mean(axis=(0, 1))
+    assert ep.summary is not None and ep.summary.strategy_steps == {"attention": 1}
+    with client.stream(background=[1, 2, 3]) as st:
+        assert st.guidance is not None and st.guidance.background == (1, 2, 3)
 
 
 def test_stream_with_default_guidance_and_explicit_end(client: AtaClient, py_mock: Any) -> None:

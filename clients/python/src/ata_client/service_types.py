@@ -8,8 +8,9 @@ middleware describe (:class:`BackendInfo`, :class:`Description`), the guidance s
 from __future__ import annotations
 
 import enum
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+import operator
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -184,6 +185,10 @@ class FailMode(enum.IntEnum):
 
 
 class Strategy(enum.IntEnum):
+    """The ``ata.v1.Strategy`` values, typed.  A value not listed here (a strategy newer than this
+    class) comes back as a plain int; the reports name strategies as text from the proto enum
+    itself (:attr:`GuidanceReport.scheduled`, :attr:`StrategyReport.strategy_name`)."""
+
     UNSPECIFIED = ata_pb2.STRATEGY_UNSPECIFIED
     #: Attention-guided mask from the probed attention grid.
     ATTENTION = ata_pb2.STRATEGY_ATTENTION
@@ -210,13 +215,52 @@ def _enum(cls: type[enum.IntEnum], v: int) -> Any:
         return int(v)
 
 
+def _strategy_name(v: int) -> str:
+    """A strategy's name as the package spells it: the ``ata.v1.Strategy`` value's name without
+    ``STRATEGY_``, lowercased (``attention``, ``action``, ``blur``; the server's own names).  Read
+    from the generated enum, so a strategy added to the proto needs no change here; a value these
+    stubs do not know (a newer server) is its number as text."""
+    try:
+        name = ata_pb2.Strategy.Name(int(v))
+    except ValueError:
+        return str(int(v))
+    return name.removeprefix("STRATEGY_").lower()
+
+
+def _background(value: Any) -> tuple[int, int, int]:
+    """``overrides.background`` checked: three integers [r, g, b], each 0-255."""
+    what = "overrides.background"
+    try:
+        if isinstance(value, str | bytes):
+            raise TypeError
+        values = tuple(value)
+    except TypeError:
+        raise InvalidArgumentError(f"{what}: expected three integers [r, g, b], got {value!r}") from None
+    if len(values) != 3:
+        raise InvalidArgumentError(f"{what}: expected three values [r, g, b], got {len(values)}")
+    out: list[int] = []
+    for i, c in enumerate(values):
+        try:
+            if isinstance(c, bool):
+                raise TypeError
+            n = operator.index(c)
+        except TypeError:
+            raise InvalidArgumentError(f"{what}[{i}]: expected an integer 0-255, got {c!r}") from None
+        if not 0 <= n <= 255:
+            raise InvalidArgumentError(f"{what}[{i}]: {n} is not in 0-255")
+        out.append(n)
+    return out[0], out[1], out[2]
+
+
 @dataclass(frozen=True)
 class GuidanceOverrides:
     """Per-episode (or per-call in stateless mode) changes to the server's default guidance.
 
     ``None`` keeps the default.  ``preset`` is applied first, then the other fields.
     ``attention_freq``: ``"never"``, ``"once"`` or a positive int; ``action_step`` < 0 disables
-    the action-guided strategy; ``blur``: ``"never"``, ``"first"`` or ``"random:P:SEED"``.
+    the action-guided strategy; ``blur``: ``"never"``, ``"first"`` or ``"random:P:SEED"``;
+    ``background``: the blend colour ``(r, g, b)``, three integers 0-255 (checked here, kept as
+    a tuple).
     """
 
     preset: str | None = None
@@ -229,6 +273,11 @@ class GuidanceOverrides:
     alpha_deg: float | None = None
     z_depth: float | None = None
     blur: str | None = None
+    background: Iterable[int] | None = None
+
+    def __post_init__(self) -> None:
+        if self.background is not None:
+            object.__setattr__(self, "background", _background(self.background))
 
     def to_proto(self) -> ata_pb2.GuidanceOverrides:
         m = ata_pb2.GuidanceOverrides()
@@ -261,12 +310,20 @@ class GuidanceOverrides:
             m.z_depth = float(self.z_depth)
         if self.blur is not None:
             m.blur = self.blur
+        if self.background is not None:
+            m.background.extend(self.background)
         return m
 
 
 @dataclass(frozen=True)
 class GuidanceConfig:
-    """The guidance in force for an episode or a call (``action_step`` -1 = off)."""
+    """The guidance in force for an episode or a call (``action_step`` -1 = off).
+
+    ``background`` is the blend colour ``(r, g, b)``; ``attention_map`` the map the attention
+    mask is built from (``raw``, ``peak``, ``peak:K``, ``peaks:N``); ``tool_axis`` the unit axis
+    in the end-effector frame the action cone points along (``(0, 0, 0)`` from a server that
+    does not report it); ``per_head`` whether the probe asks for per-head grids.
+    """
 
     preset: str
     attention_freq: str
@@ -279,9 +336,15 @@ class GuidanceConfig:
     z_depth: float
     blur: str
     background: tuple[int, ...]
+    attention_map: str = ""
+    tool_axis: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    per_head: bool = False
 
     @classmethod
     def from_proto(cls, m: ata_pb2.GuidanceConfig) -> GuidanceConfig:
+        axis = tuple(float(v) for v in m.tool_axis) or (0.0, 0.0, 0.0)
+        if len(axis) != 3:
+            raise InternalError(f"guidance.tool_axis: expected three values, got {len(axis)}")
         return cls(
             preset=m.preset,
             attention_freq=m.attention_freq,
@@ -294,6 +357,9 @@ class GuidanceConfig:
             z_depth=m.z_depth,
             blur=m.blur,
             background=tuple(m.background),
+            attention_map=m.attention_map,
+            tool_axis=(axis[0], axis[1], axis[2]),
+            per_head=m.per_head,
         )
 
     def attention_at(self, step: int) -> bool:
@@ -371,10 +437,21 @@ class StrategyReport:
     def from_proto(cls, m: ata_pb2.StrategyReport) -> StrategyReport:
         return cls(_enum(Strategy, m.strategy), m.camera, _enum(Outcome, m.outcome), m.reason_code, m.reason)
 
+    @property
+    def strategy_name(self) -> str:
+        """The strategy's name as in :attr:`GuidanceReport.scheduled` (``"attention"``, ...; also
+        for a value :class:`Strategy` does not name)."""
+        return _strategy_name(self.strategy)
+
 
 @dataclass(frozen=True)
 class GuidanceReport:
-    """What guidance did on one call."""
+    """What guidance did on one call.
+
+    ``scheduled`` names every strategy scheduled at this step in the order applied
+    (``("attention", "action")``); the ``*_scheduled`` booleans say the same for the strategies
+    they name.
+    """
 
     step: int
     attention_scheduled: bool
@@ -383,6 +460,7 @@ class GuidanceReport:
     layer: int
     strategies: tuple[StrategyReport, ...]
     timings: StageTimings
+    scheduled: tuple[str, ...] = ()
 
     @classmethod
     def from_proto(cls, m: ata_pb2.GuidanceReport) -> GuidanceReport:
@@ -394,6 +472,7 @@ class GuidanceReport:
             layer=m.layer,
             strategies=tuple(StrategyReport.from_proto(s) for s in m.strategies),
             timings=StageTimings.from_proto(m.timings),
+            scheduled=tuple(_strategy_name(v) for v in m.scheduled),
         )
 
     def outcome(self, strategy: Strategy, camera: str) -> Outcome | None:
@@ -448,7 +527,12 @@ class ActResult:
 
 @dataclass(frozen=True)
 class EpisodeSummary:
-    """Totals over an episode."""
+    """Totals over an episode.
+
+    ``strategy_steps`` maps each strategy applied at least once (named as in
+    :attr:`GuidanceReport.scheduled`) to the steps it changed a frame on, in the order strategies
+    apply; ``attention_steps`` / ``action_steps`` say the same for those two.
+    """
 
     episode_id: str
     steps: int
@@ -458,6 +542,7 @@ class EpisodeSummary:
     fail_open: int
     total_timings: StageTimings
     errors: int
+    strategy_steps: dict[str, int] = field(default_factory=dict)
 
     @classmethod
     def from_proto(cls, m: ata_pb2.EpisodeSummary) -> EpisodeSummary:
@@ -470,4 +555,5 @@ class EpisodeSummary:
             fail_open=int(m.fail_open),
             total_timings=StageTimings.from_proto(m.total_timings),
             errors=int(m.errors),
+            strategy_steps={_strategy_name(e.strategy): int(e.steps) for e in m.strategy_steps},
         )

@@ -26,57 +26,59 @@ from ata_client._proto.ata.v1 import backend_pb2 as ata_dot_v1_dot_backend__pb2
 from ata_client._proto.ata.v1 import types_pb2 as ata_dot_v1_dot_types__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x10\x61ta/v1/ata.proto\x12\x06\x61ta.v1\x1a\x14\x61ta/v1/backend.proto\x1a\x12\x61ta/v1/types.proto\"\x1b\n\nCameraList\x12\r\n\x05names\x18\x01 \x03(\t\"\x8b\x03\n\x11GuidanceOverrides\x12\x13\n\x06preset\x18\x01 \x01(\tH\x00\x88\x01\x01\x12\x1b\n\x0e\x61ttention_freq\x18\x02 \x01(\tH\x01\x88\x01\x01\x12\x12\n\x05layer\x18\x03 \x01(\rH\x02\x88\x01\x01\x12\x18\n\x0b\x61\x63tion_step\x18\x04 \x01(\x03H\x03\x88\x01\x01\x12#\n\x07\x63\x61meras\x18\x05 \x01(\x0b\x32\x12.ata.v1.CameraList\x12#\n\tfail_mode\x18\x06 \x01(\x0e\x32\x10.ata.v1.FailMode\x12\x1c\n\x0fprobe_budget_ms\x18\x07 \x01(\rH\x04\x88\x01\x01\x12\x16\n\talpha_deg\x18\x08 \x01(\x01H\x05\x88\x01\x01\x12\x14\n\x07z_depth\x18\t \x01(\x01H\x06\x88\x01\x01\x12\x11\n\x04\x62lur\x18\n \x01(\tH\x07\x88\x01\x01\x42\t\n\x07_presetB\x11\n\x0f_attention_freqB\x08\n\x06_layerB\x0e\n\x0c_action_stepB\x12\n\x10_probe_budget_msB\x0c\n\n_alpha_degB\n\n\x08_z_depthB\x07\n\x05_blur\"\xf1\x01\n\x0eGuidanceConfig\x12\x0e\n\x06preset\x18\x01 \x01(\t\x12\x16\n\x0e\x61ttention_freq\x18\x02 \x01(\t\x12\r\n\x05layer\x18\x03 \x01(\r\x12\x13\n\x0b\x61\x63tion_step\x18\x04 \x01(\x03\x12\x0f\n\x07\x63\x61meras\x18\x05 \x03(\t\x12#\n\tfail_mode\x18\x06 \x01(\x0e\x32\x10.ata.v1.FailMode\x12\x17\n\x0fprobe_budget_ms\x18\x07 \x01(\r\x12\x11\n\talpha_deg\x18\x08 \x01(\x01\x12\x0f\n\x07z_depth\x18\t \x01(\x01\x12\x0c\n\x04\x62lur\x18\n \x01(\t\x12\x12\n\nbackground\x18\x0b \x03(\r\"i\n\x06Limits\x12\x12\n\nmax_pixels\x18\x01 \x01(\x04\x12\x14\n\x0cmax_episodes\x18\x02 \x01(\r\x12\x1a\n\x12\x65pisode_idle_ttl_s\x18\x03 \x01(\x04\x12\x19\n\x11max_message_bytes\x18\x04 \x01(\x04\"\x11\n\x0f\x44\x65scribeRequest\"\xa2\x01\n\x10\x44\x65scribeResponse\x12$\n\x07\x62\x61\x63kend\x18\x01 \x01(\x0b\x32\x13.ata.v1.BackendInfo\x12\x30\n\x10\x64\x65\x66\x61ult_guidance\x18\x02 \x01(\x0b\x32\x16.ata.v1.GuidanceConfig\x12\x1e\n\x06limits\x18\x03 \x01(\x0b\x32\x0e.ata.v1.Limits\x12\x16\n\x0eserver_version\x18\x04 \x01(\t\"C\n\x13StartEpisodeRequest\x12,\n\toverrides\x18\x01 \x01(\x0b\x32\x19.ata.v1.GuidanceOverrides\"T\n\x14StartEpisodeResponse\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12(\n\x08guidance\x18\x02 \x01(\x0b\x32\x16.ata.v1.GuidanceConfig\"\x94\x01\n\nActRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12(\n\x0bobservation\x18\x02 \x01(\x0b\x32\x13.ata.v1.Observation\x12\x11\n\x04step\x18\x03 \x01(\x04H\x00\x88\x01\x01\x12,\n\toverrides\x18\x04 \x01(\x0b\x32\x19.ata.v1.GuidanceOverridesB\x07\n\x05_step\"j\n\x0cStageTimings\x12\x11\n\tdecode_us\x18\x01 \x01(\x04\x12\x10\n\x08probe_us\x18\x02 \x01(\x04\x12\x0f\n\x07mask_us\x18\x03 \x01(\x04\x12\x12\n\npredict_us\x18\x04 \x01(\x04\x12\x10\n\x08total_us\x18\x05 \x01(\x04\"\x8b\x01\n\x0eStrategyReport\x12\"\n\x08strategy\x18\x01 \x01(\x0e\x32\x10.ata.v1.Strategy\x12\x0e\n\x06\x63\x61mera\x18\x02 \x01(\t\x12 \n\x07outcome\x18\x03 \x01(\x0e\x32\x0f.ata.v1.Outcome\x12\x13\n\x0breason_code\x18\x04 \x01(\t\x12\x0e\n\x06reason\x18\x05 \x01(\t\"\xcf\x01\n\x0eGuidanceReport\x12\x0c\n\x04step\x18\x01 \x01(\x04\x12\x1b\n\x13\x61ttention_scheduled\x18\x02 \x01(\x08\x12\x18\n\x10\x61\x63tion_scheduled\x18\x03 \x01(\x08\x12\x16\n\x0e\x62lur_scheduled\x18\x04 \x01(\x08\x12\r\n\x05layer\x18\x05 \x01(\r\x12*\n\nstrategies\x18\x06 \x03(\x0b\x32\x16.ata.v1.StrategyReport\x12%\n\x07timings\x18\x07 \x01(\x0b\x32\x14.ata.v1.StageTimings\"q\n\x0b\x41\x63tResponse\x12$\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x13.ata.v1.ActionChunk\x12(\n\x08guidance\x18\x02 \x01(\x0b\x32\x16.ata.v1.GuidanceReport\x12\x12\n\nepisode_id\x18\x03 \x01(\t\"\'\n\x11\x45ndEpisodeRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\"\xc8\x01\n\x0e\x45pisodeSummary\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\r\n\x05steps\x18\x02 \x01(\x04\x12\x14\n\x0cguided_steps\x18\x03 \x01(\x04\x12\x17\n\x0f\x61ttention_steps\x18\x04 \x01(\x04\x12\x14\n\x0c\x61\x63tion_steps\x18\x05 \x01(\x04\x12\x11\n\tfail_open\x18\x06 \x01(\x04\x12+\n\rtotal_timings\x18\x07 \x01(\x0b\x32\x14.ata.v1.StageTimings\x12\x0e\n\x06\x65rrors\x18\x08 \x01(\x04\"=\n\x12\x45ndEpisodeResponse\x12\'\n\x07summary\x18\x01 \x01(\x0b\x32\x16.ata.v1.EpisodeSummary\"*\n\tStepError\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t\"\x93\x01\n\x0e\x45pisodeRequest\x12,\n\x05start\x18\x01 \x01(\x0b\x32\x1b.ata.v1.StartEpisodeRequestH\x00\x12!\n\x03\x61\x63t\x18\x02 \x01(\x0b\x32\x12.ata.v1.ActRequestH\x00\x12(\n\x03\x65nd\x18\x03 \x01(\x0b\x32\x19.ata.v1.EndEpisodeRequestH\x00\x42\x06\n\x04kind\"\xbf\x01\n\x0f\x45pisodeResponse\x12/\n\x07started\x18\x01 \x01(\x0b\x32\x1c.ata.v1.StartEpisodeResponseH\x00\x12\"\n\x03\x61\x63t\x18\x02 \x01(\x0b\x32\x13.ata.v1.ActResponseH\x00\x12\"\n\x05\x65rror\x18\x03 \x01(\x0b\x32\x11.ata.v1.StepErrorH\x00\x12+\n\x05\x65nded\x18\x04 \x01(\x0b\x32\x1a.ata.v1.EndEpisodeResponseH\x00\x42\x06\n\x04kind*O\n\x08\x46\x61ilMode\x12\x19\n\x15\x46\x41IL_MODE_UNSPECIFIED\x10\x00\x12\x12\n\x0e\x46\x41IL_MODE_OPEN\x10\x01\x12\x14\n\x10\x46\x41IL_MODE_CLOSED\x10\x02*d\n\x08Strategy\x12\x18\n\x14STRATEGY_UNSPECIFIED\x10\x00\x12\x16\n\x12STRATEGY_ATTENTION\x10\x01\x12\x13\n\x0fSTRATEGY_ACTION\x10\x02\x12\x11\n\rSTRATEGY_BLUR\x10\x03*l\n\x07Outcome\x12\x17\n\x13OUTCOME_UNSPECIFIED\x10\x00\x12\x13\n\x0fOUTCOME_APPLIED\x10\x01\x12\x1a\n\x16OUTCOME_NOT_APPLICABLE\x10\x02\x12\x17\n\x13OUTCOME_FAILED_OPEN\x10\x03\x32\xcb\x02\n\nAtaService\x12=\n\x08\x44\x65scribe\x12\x17.ata.v1.DescribeRequest\x1a\x18.ata.v1.DescribeResponse\x12I\n\x0cStartEpisode\x12\x1b.ata.v1.StartEpisodeRequest\x1a\x1c.ata.v1.StartEpisodeResponse\x12.\n\x03\x41\x63t\x12\x12.ata.v1.ActRequest\x1a\x13.ata.v1.ActResponse\x12>\n\x07\x45pisode\x12\x16.ata.v1.EpisodeRequest\x1a\x17.ata.v1.EpisodeResponse(\x01\x30\x01\x12\x43\n\nEndEpisode\x12\x19.ata.v1.EndEpisodeRequest\x1a\x1a.ata.v1.EndEpisodeResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x10\x61ta/v1/ata.proto\x12\x06\x61ta.v1\x1a\x14\x61ta/v1/backend.proto\x1a\x12\x61ta/v1/types.proto\"\x1b\n\nCameraList\x12\r\n\x05names\x18\x01 \x03(\t\"\x9f\x03\n\x11GuidanceOverrides\x12\x13\n\x06preset\x18\x01 \x01(\tH\x00\x88\x01\x01\x12\x1b\n\x0e\x61ttention_freq\x18\x02 \x01(\tH\x01\x88\x01\x01\x12\x12\n\x05layer\x18\x03 \x01(\rH\x02\x88\x01\x01\x12\x18\n\x0b\x61\x63tion_step\x18\x04 \x01(\x03H\x03\x88\x01\x01\x12#\n\x07\x63\x61meras\x18\x05 \x01(\x0b\x32\x12.ata.v1.CameraList\x12#\n\tfail_mode\x18\x06 \x01(\x0e\x32\x10.ata.v1.FailMode\x12\x1c\n\x0fprobe_budget_ms\x18\x07 \x01(\rH\x04\x88\x01\x01\x12\x16\n\talpha_deg\x18\x08 \x01(\x01H\x05\x88\x01\x01\x12\x14\n\x07z_depth\x18\t \x01(\x01H\x06\x88\x01\x01\x12\x11\n\x04\x62lur\x18\n \x01(\tH\x07\x88\x01\x01\x12\x12\n\nbackground\x18\x0b \x03(\rB\t\n\x07_presetB\x11\n\x0f_attention_freqB\x08\n\x06_layerB\x0e\n\x0c_action_stepB\x12\n\x10_probe_budget_msB\x0c\n\n_alpha_degB\n\n\x08_z_depthB\x07\n\x05_blur\"\xad\x02\n\x0eGuidanceConfig\x12\x0e\n\x06preset\x18\x01 \x01(\t\x12\x16\n\x0e\x61ttention_freq\x18\x02 \x01(\t\x12\r\n\x05layer\x18\x03 \x01(\r\x12\x13\n\x0b\x61\x63tion_step\x18\x04 \x01(\x03\x12\x0f\n\x07\x63\x61meras\x18\x05 \x03(\t\x12#\n\tfail_mode\x18\x06 \x01(\x0e\x32\x10.ata.v1.FailMode\x12\x17\n\x0fprobe_budget_ms\x18\x07 \x01(\r\x12\x11\n\talpha_deg\x18\x08 \x01(\x01\x12\x0f\n\x07z_depth\x18\t \x01(\x01\x12\x0c\n\x04\x62lur\x18\n \x01(\t\x12\x12\n\nbackground\x18\x0b \x03(\r\x12\x15\n\rattention_map\x18\x0c \x01(\t\x12\x11\n\ttool_axis\x18\r \x03(\x01\x12\x10\n\x08per_head\x18\x0e \x01(\x08\"i\n\x06Limits\x12\x12\n\nmax_pixels\x18\x01 \x01(\x04\x12\x14\n\x0cmax_episodes\x18\x02 \x01(\r\x12\x1a\n\x12\x65pisode_idle_ttl_s\x18\x03 \x01(\x04\x12\x19\n\x11max_message_bytes\x18\x04 \x01(\x04\"\x11\n\x0f\x44\x65scribeRequest\"\xa2\x01\n\x10\x44\x65scribeResponse\x12$\n\x07\x62\x61\x63kend\x18\x01 \x01(\x0b\x32\x13.ata.v1.BackendInfo\x12\x30\n\x10\x64\x65\x66\x61ult_guidance\x18\x02 \x01(\x0b\x32\x16.ata.v1.GuidanceConfig\x12\x1e\n\x06limits\x18\x03 \x01(\x0b\x32\x0e.ata.v1.Limits\x12\x16\n\x0eserver_version\x18\x04 \x01(\t\"C\n\x13StartEpisodeRequest\x12,\n\toverrides\x18\x01 \x01(\x0b\x32\x19.ata.v1.GuidanceOverrides\"T\n\x14StartEpisodeResponse\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12(\n\x08guidance\x18\x02 \x01(\x0b\x32\x16.ata.v1.GuidanceConfig\"\x94\x01\n\nActRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12(\n\x0bobservation\x18\x02 \x01(\x0b\x32\x13.ata.v1.Observation\x12\x11\n\x04step\x18\x03 \x01(\x04H\x00\x88\x01\x01\x12,\n\toverrides\x18\x04 \x01(\x0b\x32\x19.ata.v1.GuidanceOverridesB\x07\n\x05_step\"j\n\x0cStageTimings\x12\x11\n\tdecode_us\x18\x01 \x01(\x04\x12\x10\n\x08probe_us\x18\x02 \x01(\x04\x12\x0f\n\x07mask_us\x18\x03 \x01(\x04\x12\x12\n\npredict_us\x18\x04 \x01(\x04\x12\x10\n\x08total_us\x18\x05 \x01(\x04\"\x8b\x01\n\x0eStrategyReport\x12\"\n\x08strategy\x18\x01 \x01(\x0e\x32\x10.ata.v1.Strategy\x12\x0e\n\x06\x63\x61mera\x18\x02 \x01(\t\x12 \n\x07outcome\x18\x03 \x01(\x0e\x32\x0f.ata.v1.Outcome\x12\x13\n\x0breason_code\x18\x04 \x01(\t\x12\x0e\n\x06reason\x18\x05 \x01(\t\"\xf4\x01\n\x0eGuidanceReport\x12\x0c\n\x04step\x18\x01 \x01(\x04\x12\x1b\n\x13\x61ttention_scheduled\x18\x02 \x01(\x08\x12\x18\n\x10\x61\x63tion_scheduled\x18\x03 \x01(\x08\x12\x16\n\x0e\x62lur_scheduled\x18\x04 \x01(\x08\x12#\n\tscheduled\x18\x08 \x03(\x0e\x32\x10.ata.v1.Strategy\x12\r\n\x05layer\x18\x05 \x01(\r\x12*\n\nstrategies\x18\x06 \x03(\x0b\x32\x16.ata.v1.StrategyReport\x12%\n\x07timings\x18\x07 \x01(\x0b\x32\x14.ata.v1.StageTimings\"q\n\x0b\x41\x63tResponse\x12$\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x13.ata.v1.ActionChunk\x12(\n\x08guidance\x18\x02 \x01(\x0b\x32\x16.ata.v1.GuidanceReport\x12\x12\n\nepisode_id\x18\x03 \x01(\t\"\'\n\x11\x45ndEpisodeRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\"\xf7\x01\n\x0e\x45pisodeSummary\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\r\n\x05steps\x18\x02 \x01(\x04\x12\x14\n\x0cguided_steps\x18\x03 \x01(\x04\x12\x17\n\x0f\x61ttention_steps\x18\x04 \x01(\x04\x12\x14\n\x0c\x61\x63tion_steps\x18\x05 \x01(\x04\x12-\n\x0estrategy_steps\x18\t \x03(\x0b\x32\x15.ata.v1.StrategySteps\x12\x11\n\tfail_open\x18\x06 \x01(\x04\x12+\n\rtotal_timings\x18\x07 \x01(\x0b\x32\x14.ata.v1.StageTimings\x12\x0e\n\x06\x65rrors\x18\x08 \x01(\x04\"B\n\rStrategySteps\x12\"\n\x08strategy\x18\x01 \x01(\x0e\x32\x10.ata.v1.Strategy\x12\r\n\x05steps\x18\x02 \x01(\x04\"=\n\x12\x45ndEpisodeResponse\x12\'\n\x07summary\x18\x01 \x01(\x0b\x32\x16.ata.v1.EpisodeSummary\"*\n\tStepError\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t\"\x93\x01\n\x0e\x45pisodeRequest\x12,\n\x05start\x18\x01 \x01(\x0b\x32\x1b.ata.v1.StartEpisodeRequestH\x00\x12!\n\x03\x61\x63t\x18\x02 \x01(\x0b\x32\x12.ata.v1.ActRequestH\x00\x12(\n\x03\x65nd\x18\x03 \x01(\x0b\x32\x19.ata.v1.EndEpisodeRequestH\x00\x42\x06\n\x04kind\"\xbf\x01\n\x0f\x45pisodeResponse\x12/\n\x07started\x18\x01 \x01(\x0b\x32\x1c.ata.v1.StartEpisodeResponseH\x00\x12\"\n\x03\x61\x63t\x18\x02 \x01(\x0b\x32\x13.ata.v1.ActResponseH\x00\x12\"\n\x05\x65rror\x18\x03 \x01(\x0b\x32\x11.ata.v1.StepErrorH\x00\x12+\n\x05\x65nded\x18\x04 \x01(\x0b\x32\x1a.ata.v1.EndEpisodeResponseH\x00\x42\x06\n\x04kind*O\n\x08\x46\x61ilMode\x12\x19\n\x15\x46\x41IL_MODE_UNSPECIFIED\x10\x00\x12\x12\n\x0e\x46\x41IL_MODE_OPEN\x10\x01\x12\x14\n\x10\x46\x41IL_MODE_CLOSED\x10\x02*d\n\x08Strategy\x12\x18\n\x14STRATEGY_UNSPECIFIED\x10\x00\x12\x16\n\x12STRATEGY_ATTENTION\x10\x01\x12\x13\n\x0fSTRATEGY_ACTION\x10\x02\x12\x11\n\rSTRATEGY_BLUR\x10\x03*l\n\x07Outcome\x12\x17\n\x13OUTCOME_UNSPECIFIED\x10\x00\x12\x13\n\x0fOUTCOME_APPLIED\x10\x01\x12\x1a\n\x16OUTCOME_NOT_APPLICABLE\x10\x02\x12\x17\n\x13OUTCOME_FAILED_OPEN\x10\x03\x32\xcb\x02\n\nAtaService\x12=\n\x08\x44\x65scribe\x12\x17.ata.v1.DescribeRequest\x1a\x18.ata.v1.DescribeResponse\x12I\n\x0cStartEpisode\x12\x1b.ata.v1.StartEpisodeRequest\x1a\x1c.ata.v1.StartEpisodeResponse\x12.\n\x03\x41\x63t\x12\x12.ata.v1.ActRequest\x1a\x13.ata.v1.ActResponse\x12>\n\x07\x45pisode\x12\x16.ata.v1.EpisodeRequest\x1a\x17.ata.v1.EpisodeResponse(\x01\x30\x01\x12\x43\n\nEndEpisode\x12\x19.ata.v1.EndEpisodeRequest\x1a\x1a.ata.v1.EndEpisodeResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'ata.v1.ata_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_FAILMODE']._serialized_start=2608
-  _globals['_FAILMODE']._serialized_end=2687
-  _globals['_STRATEGY']._serialized_start=2689
-  _globals['_STRATEGY']._serialized_end=2789
-  _globals['_OUTCOME']._serialized_start=2791
-  _globals['_OUTCOME']._serialized_end=2899
+  _globals['_FAILMODE']._serialized_start=2840
+  _globals['_FAILMODE']._serialized_end=2919
+  _globals['_STRATEGY']._serialized_start=2921
+  _globals['_STRATEGY']._serialized_end=3021
+  _globals['_OUTCOME']._serialized_start=3023
+  _globals['_OUTCOME']._serialized_end=3131
   _globals['_CAMERALIST']._serialized_start=70
   _globals['_CAMERALIST']._serialized_end=97
   _globals['_GUIDANCEOVERRIDES']._serialized_start=100
-  _globals['_GUIDANCEOVERRIDES']._serialized_end=495
-  _globals['_GUIDANCECONFIG']._serialized_start=498
-  _globals['_GUIDANCECONFIG']._serialized_end=739
-  _globals['_LIMITS']._serialized_start=741
-  _globals['_LIMITS']._serialized_end=846
-  _globals['_DESCRIBEREQUEST']._serialized_start=848
-  _globals['_DESCRIBEREQUEST']._serialized_end=865
-  _globals['_DESCRIBERESPONSE']._serialized_start=868
-  _globals['_DESCRIBERESPONSE']._serialized_end=1030
-  _globals['_STARTEPISODEREQUEST']._serialized_start=1032
-  _globals['_STARTEPISODEREQUEST']._serialized_end=1099
-  _globals['_STARTEPISODERESPONSE']._serialized_start=1101
-  _globals['_STARTEPISODERESPONSE']._serialized_end=1185
-  _globals['_ACTREQUEST']._serialized_start=1188
-  _globals['_ACTREQUEST']._serialized_end=1336
-  _globals['_STAGETIMINGS']._serialized_start=1338
-  _globals['_STAGETIMINGS']._serialized_end=1444
-  _globals['_STRATEGYREPORT']._serialized_start=1447
-  _globals['_STRATEGYREPORT']._serialized_end=1586
-  _globals['_GUIDANCEREPORT']._serialized_start=1589
-  _globals['_GUIDANCEREPORT']._serialized_end=1796
-  _globals['_ACTRESPONSE']._serialized_start=1798
-  _globals['_ACTRESPONSE']._serialized_end=1911
-  _globals['_ENDEPISODEREQUEST']._serialized_start=1913
-  _globals['_ENDEPISODEREQUEST']._serialized_end=1952
-  _globals['_EPISODESUMMARY']._serialized_start=1955
-  _globals['_EPISODESUMMARY']._serialized_end=2155
-  _globals['_ENDEPISODERESPONSE']._serialized_start=2157
-  _globals['_ENDEPISODERESPONSE']._serialized_end=2218
-  _globals['_STEPERROR']._serialized_start=2220
-  _globals['_STEPERROR']._serialized_end=2262
-  _globals['_EPISODEREQUEST']._serialized_start=2265
-  _globals['_EPISODEREQUEST']._serialized_end=2412
-  _globals['_EPISODERESPONSE']._serialized_start=2415
-  _globals['_EPISODERESPONSE']._serialized_end=2606
-  _globals['_ATASERVICE']._serialized_start=2902
-  _globals['_ATASERVICE']._serialized_end=3233
+  _globals['_GUIDANCEOVERRIDES']._serialized_end=515
+  _globals['_GUIDANCECONFIG']._serialized_start=518
+  _globals['_GUIDANCECONFIG']._serialized_end=819
+  _globals['_LIMITS']._serialized_start=821
+  _globals['_LIMITS']._serialized_end=926
+  _globals['_DESCRIBEREQUEST']._serialized_start=928
+  _globals['_DESCRIBEREQUEST']._serialized_end=945
+  _globals['_DESCRIBERESPONSE']._serialized_start=948
+  _globals['_DESCRIBERESPONSE']._serialized_end=1110
+  _globals['_STARTEPISODEREQUEST']._serialized_start=1112
+  _globals['_STARTEPISODEREQUEST']._serialized_end=1179
+  _globals['_STARTEPISODERESPONSE']._serialized_start=1181
+  _globals['_STARTEPISODERESPONSE']._serialized_end=1265
+  _globals['_ACTREQUEST']._serialized_start=1268
+  _globals['_ACTREQUEST']._serialized_end=1416
+  _globals['_STAGETIMINGS']._serialized_start=1418
+  _globals['_STAGETIMINGS']._serialized_end=1524
+  _globals['_STRATEGYREPORT']._serialized_start=1527
+  _globals['_STRATEGYREPORT']._serialized_end=1666
+  _globals['_GUIDANCEREPORT']._serialized_start=1669
+  _globals['_GUIDANCEREPORT']._serialized_end=1913
+  _globals['_ACTRESPONSE']._serialized_start=1915
+  _globals['_ACTRESPONSE']._serialized_end=2028
+  _globals['_ENDEPISODEREQUEST']._serialized_start=2030
+  _globals['_ENDEPISODEREQUEST']._serialized_end=2069
+  _globals['_EPISODESUMMARY']._serialized_start=2072
+  _globals['_EPISODESUMMARY']._serialized_end=2319
+  _globals['_STRATEGYSTEPS']._serialized_start=2321
+  _globals['_STRATEGYSTEPS']._serialized_end=2387
+  _globals['_ENDEPISODERESPONSE']._serialized_start=2389
+  _globals['_ENDEPISODERESPONSE']._serialized_end=2450
+  _globals['_STEPERROR']._serialized_start=2452
+  _globals['_STEPERROR']._serialized_end=2494
+  _globals['_EPISODEREQUEST']._serialized_start=2497
+  _globals['_EPISODEREQUEST']._serialized_end=2644
+  _globals['_EPISODERESPONSE']._serialized_start=2647
+  _globals['_EPISODERESPONSE']._serialized_end=2838
+  _globals['_ATASERVICE']._serialized_start=3134
+  _globals['_ATASERVICE']._serialized_end=3465
 # @@protoc_insertion_point(module_scope)

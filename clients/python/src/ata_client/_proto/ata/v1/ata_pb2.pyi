@@ -47,30 +47,6 @@ class CameraList(_message.Message):
     def __init__(self, names: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class GuidanceOverrides(_message.Message):
-    __slots__ = ("preset", "attention_freq", "layer", "action_step", "cameras", "fail_mode", "probe_budget_ms", "alpha_deg", "z_depth", "blur")
-    PRESET_FIELD_NUMBER: _ClassVar[int]
-    ATTENTION_FREQ_FIELD_NUMBER: _ClassVar[int]
-    LAYER_FIELD_NUMBER: _ClassVar[int]
-    ACTION_STEP_FIELD_NUMBER: _ClassVar[int]
-    CAMERAS_FIELD_NUMBER: _ClassVar[int]
-    FAIL_MODE_FIELD_NUMBER: _ClassVar[int]
-    PROBE_BUDGET_MS_FIELD_NUMBER: _ClassVar[int]
-    ALPHA_DEG_FIELD_NUMBER: _ClassVar[int]
-    Z_DEPTH_FIELD_NUMBER: _ClassVar[int]
-    BLUR_FIELD_NUMBER: _ClassVar[int]
-    preset: str
-    attention_freq: str
-    layer: int
-    action_step: int
-    cameras: CameraList
-    fail_mode: FailMode
-    probe_budget_ms: int
-    alpha_deg: float
-    z_depth: float
-    blur: str
-    def __init__(self, preset: _Optional[str] = ..., attention_freq: _Optional[str] = ..., layer: _Optional[int] = ..., action_step: _Optional[int] = ..., cameras: _Optional[_Union[CameraList, _Mapping]] = ..., fail_mode: _Optional[_Union[FailMode, str]] = ..., probe_budget_ms: _Optional[int] = ..., alpha_deg: _Optional[float] = ..., z_depth: _Optional[float] = ..., blur: _Optional[str] = ...) -> None: ...
-
-class GuidanceConfig(_message.Message):
     __slots__ = ("preset", "attention_freq", "layer", "action_step", "cameras", "fail_mode", "probe_budget_ms", "alpha_deg", "z_depth", "blur", "background")
     PRESET_FIELD_NUMBER: _ClassVar[int]
     ATTENTION_FREQ_FIELD_NUMBER: _ClassVar[int]
@@ -87,6 +63,35 @@ class GuidanceConfig(_message.Message):
     attention_freq: str
     layer: int
     action_step: int
+    cameras: CameraList
+    fail_mode: FailMode
+    probe_budget_ms: int
+    alpha_deg: float
+    z_depth: float
+    blur: str
+    background: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, preset: _Optional[str] = ..., attention_freq: _Optional[str] = ..., layer: _Optional[int] = ..., action_step: _Optional[int] = ..., cameras: _Optional[_Union[CameraList, _Mapping]] = ..., fail_mode: _Optional[_Union[FailMode, str]] = ..., probe_budget_ms: _Optional[int] = ..., alpha_deg: _Optional[float] = ..., z_depth: _Optional[float] = ..., blur: _Optional[str] = ..., background: _Optional[_Iterable[int]] = ...) -> None: ...
+
+class GuidanceConfig(_message.Message):
+    __slots__ = ("preset", "attention_freq", "layer", "action_step", "cameras", "fail_mode", "probe_budget_ms", "alpha_deg", "z_depth", "blur", "background", "attention_map", "tool_axis", "per_head")
+    PRESET_FIELD_NUMBER: _ClassVar[int]
+    ATTENTION_FREQ_FIELD_NUMBER: _ClassVar[int]
+    LAYER_FIELD_NUMBER: _ClassVar[int]
+    ACTION_STEP_FIELD_NUMBER: _ClassVar[int]
+    CAMERAS_FIELD_NUMBER: _ClassVar[int]
+    FAIL_MODE_FIELD_NUMBER: _ClassVar[int]
+    PROBE_BUDGET_MS_FIELD_NUMBER: _ClassVar[int]
+    ALPHA_DEG_FIELD_NUMBER: _ClassVar[int]
+    Z_DEPTH_FIELD_NUMBER: _ClassVar[int]
+    BLUR_FIELD_NUMBER: _ClassVar[int]
+    BACKGROUND_FIELD_NUMBER: _ClassVar[int]
+    ATTENTION_MAP_FIELD_NUMBER: _ClassVar[int]
+    TOOL_AXIS_FIELD_NUMBER: _ClassVar[int]
+    PER_HEAD_FIELD_NUMBER: _ClassVar[int]
+    preset: str
+    attention_freq: str
+    layer: int
+    action_step: int
     cameras: _containers.RepeatedScalarFieldContainer[str]
     fail_mode: FailMode
     probe_budget_ms: int
@@ -94,7 +99,10 @@ class GuidanceConfig(_message.Message):
     z_depth: float
     blur: str
     background: _containers.RepeatedScalarFieldContainer[int]
-    def __init__(self, preset: _Optional[str] = ..., attention_freq: _Optional[str] = ..., layer: _Optional[int] = ..., action_step: _Optional[int] = ..., cameras: _Optional[_Iterable[str]] = ..., fail_mode: _Optional[_Union[FailMode, str]] = ..., probe_budget_ms: _Optional[int] = ..., alpha_deg: _Optional[float] = ..., z_depth: _Optional[float] = ..., blur: _Optional[str] = ..., background: _Optional[_Iterable[int]] = ...) -> None: ...
+    attention_map: str
+    tool_axis: _containers.RepeatedScalarFieldContainer[float]
+    per_head: bool
+    def __init__(self, preset: _Optional[str] = ..., attention_freq: _Optional[str] = ..., layer: _Optional[int] = ..., action_step: _Optional[int] = ..., cameras: _Optional[_Iterable[str]] = ..., fail_mode: _Optional[_Union[FailMode, str]] = ..., probe_budget_ms: _Optional[int] = ..., alpha_deg: _Optional[float] = ..., z_depth: _Optional[float] = ..., blur: _Optional[str] = ..., background: _Optional[_Iterable[int]] = ..., attention_map: _Optional[str] = ..., tool_axis: _Optional[_Iterable[float]] = ..., per_head: _Optional[bool] = ...) -> None: ...
 
 class Limits(_message.Message):
     __slots__ = ("max_pixels", "max_episodes", "episode_idle_ttl_s", "max_message_bytes")
@@ -179,11 +187,12 @@ class StrategyReport(_message.Message):
     def __init__(self, strategy: _Optional[_Union[Strategy, str]] = ..., camera: _Optional[str] = ..., outcome: _Optional[_Union[Outcome, str]] = ..., reason_code: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class GuidanceReport(_message.Message):
-    __slots__ = ("step", "attention_scheduled", "action_scheduled", "blur_scheduled", "layer", "strategies", "timings")
+    __slots__ = ("step", "attention_scheduled", "action_scheduled", "blur_scheduled", "scheduled", "layer", "strategies", "timings")
     STEP_FIELD_NUMBER: _ClassVar[int]
     ATTENTION_SCHEDULED_FIELD_NUMBER: _ClassVar[int]
     ACTION_SCHEDULED_FIELD_NUMBER: _ClassVar[int]
     BLUR_SCHEDULED_FIELD_NUMBER: _ClassVar[int]
+    SCHEDULED_FIELD_NUMBER: _ClassVar[int]
     LAYER_FIELD_NUMBER: _ClassVar[int]
     STRATEGIES_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
@@ -191,10 +200,11 @@ class GuidanceReport(_message.Message):
     attention_scheduled: bool
     action_scheduled: bool
     blur_scheduled: bool
+    scheduled: _containers.RepeatedScalarFieldContainer[Strategy]
     layer: int
     strategies: _containers.RepeatedCompositeFieldContainer[StrategyReport]
     timings: StageTimings
-    def __init__(self, step: _Optional[int] = ..., attention_scheduled: _Optional[bool] = ..., action_scheduled: _Optional[bool] = ..., blur_scheduled: _Optional[bool] = ..., layer: _Optional[int] = ..., strategies: _Optional[_Iterable[_Union[StrategyReport, _Mapping]]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ...) -> None: ...
+    def __init__(self, step: _Optional[int] = ..., attention_scheduled: _Optional[bool] = ..., action_scheduled: _Optional[bool] = ..., blur_scheduled: _Optional[bool] = ..., scheduled: _Optional[_Iterable[_Union[Strategy, str]]] = ..., layer: _Optional[int] = ..., strategies: _Optional[_Iterable[_Union[StrategyReport, _Mapping]]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ...) -> None: ...
 
 class ActResponse(_message.Message):
     __slots__ = ("actions", "guidance", "episode_id")
@@ -213,12 +223,13 @@ class EndEpisodeRequest(_message.Message):
     def __init__(self, episode_id: _Optional[str] = ...) -> None: ...
 
 class EpisodeSummary(_message.Message):
-    __slots__ = ("episode_id", "steps", "guided_steps", "attention_steps", "action_steps", "fail_open", "total_timings", "errors")
+    __slots__ = ("episode_id", "steps", "guided_steps", "attention_steps", "action_steps", "strategy_steps", "fail_open", "total_timings", "errors")
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     STEPS_FIELD_NUMBER: _ClassVar[int]
     GUIDED_STEPS_FIELD_NUMBER: _ClassVar[int]
     ATTENTION_STEPS_FIELD_NUMBER: _ClassVar[int]
     ACTION_STEPS_FIELD_NUMBER: _ClassVar[int]
+    STRATEGY_STEPS_FIELD_NUMBER: _ClassVar[int]
     FAIL_OPEN_FIELD_NUMBER: _ClassVar[int]
     TOTAL_TIMINGS_FIELD_NUMBER: _ClassVar[int]
     ERRORS_FIELD_NUMBER: _ClassVar[int]
@@ -227,10 +238,19 @@ class EpisodeSummary(_message.Message):
     guided_steps: int
     attention_steps: int
     action_steps: int
+    strategy_steps: _containers.RepeatedCompositeFieldContainer[StrategySteps]
     fail_open: int
     total_timings: StageTimings
     errors: int
-    def __init__(self, episode_id: _Optional[str] = ..., steps: _Optional[int] = ..., guided_steps: _Optional[int] = ..., attention_steps: _Optional[int] = ..., action_steps: _Optional[int] = ..., fail_open: _Optional[int] = ..., total_timings: _Optional[_Union[StageTimings, _Mapping]] = ..., errors: _Optional[int] = ...) -> None: ...
+    def __init__(self, episode_id: _Optional[str] = ..., steps: _Optional[int] = ..., guided_steps: _Optional[int] = ..., attention_steps: _Optional[int] = ..., action_steps: _Optional[int] = ..., strategy_steps: _Optional[_Iterable[_Union[StrategySteps, _Mapping]]] = ..., fail_open: _Optional[int] = ..., total_timings: _Optional[_Union[StageTimings, _Mapping]] = ..., errors: _Optional[int] = ...) -> None: ...
+
+class StrategySteps(_message.Message):
+    __slots__ = ("strategy", "steps")
+    STRATEGY_FIELD_NUMBER: _ClassVar[int]
+    STEPS_FIELD_NUMBER: _ClassVar[int]
+    strategy: Strategy
+    steps: int
+    def __init__(self, strategy: _Optional[_Union[Strategy, str]] = ..., steps: _Optional[int] = ...) -> None: ...
 
 class EndEpisodeResponse(_message.Message):
     __slots__ = ("summary",)
