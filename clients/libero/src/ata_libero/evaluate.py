@@ -232,7 +232,7 @@ class GrpcPolicy:
         state = RobotState(eef=EefPose.from_axis_angle(st[:3], st[3:6]), gripper=st[6:8],
                            extra={"libero_state": st})
         actions, rep = self.ep.act(images=o["images"], instruction=instruction, state=state, cameras=cams)
-        applied = sorted({s.strategy.name.lower() for s in rep.strategies if s.outcome.name == "APPLIED"})
+        applied = sorted({s.strategy_name for s in rep.strategies if s.outcome.name == "APPLIED"})
         return np.asarray(actions, dtype=np.float32), {"step": rep.step, "applied": applied,
                                                        "failed_open": len(rep.failed_open)}
 

@@ -276,7 +276,7 @@ def self_guided(obs: Any, layer: int, contrast: float, peak: bool = False) -> An
 
 def run_episode(task: dict[str, Any]) -> dict[str, Any]:
     """One episode through ``ata serve``; ``task``: suite, arm (Arm fields), seed, exec, keep_frames."""
-    from ata_client import AtaError, CameraParams, EefPose, Intrinsics, RobotState, Strategy
+    from ata_client import AtaError, CameraParams, EefPose, Intrinsics, RobotState
 
     arm = Arm(**task["arm"])
     env = _env(task["suite"])
@@ -286,7 +286,6 @@ def run_episode(task: dict[str, Any]) -> dict[str, Any]:
     log: list[list[Any]] = []
     frames: list[dict[str, Any]] = []
     success, error = False, ""
-    names = {Strategy.ATTENTION: "attention", Strategy.ACTION: "action", Strategy.BLUR: "blur"}
     config: dict[str, Any] = {}
     try:
         with _W["client"].episode(**arm.overrides(int(task["seed"]))) as ep:
@@ -308,7 +307,7 @@ def run_episode(task: dict[str, Any]) -> dict[str, Any]:
                     error = f"{type(e).__name__}: {e}"
                     break
                 calls += 1
-                applied = [names.get(s.strategy, "?") for s in rep.strategies if s.outcome.name == "APPLIED"]
+                applied = [s.strategy_name for s in rep.strategies if s.outcome.name == "APPLIED"]
                 fail_open += len(rep.failed_open)
                 att += int("attention" in applied)
                 act += int("action" in applied)
