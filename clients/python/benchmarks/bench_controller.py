@@ -12,7 +12,9 @@ each round), every path sending the same step: one 224x224 raw RGB frame, an 8-f
 - ``AtaClient`` against ``ata serve`` over gRPC: stateless ``act``, ``Episode.act``,
   ``EpisodeStream.act`` (the bidirectional stream), ``AsyncAtaClient.act`` (grpc.aio) and,
   for reference, the 0.1 client's message path (``observation_to_proto`` + the generated stub
-  + ``ActResult.from_proto``).
+  + ``ActResult.from_proto``);
+- ``AtaClient("ipc:///...")`` against the same server's controller IPC socket
+  (``--ipc-listen``; a controller on the server's host): stateless ``act`` and ``Episode.act``.
 
 ``ata serve --backend mock --preset none`` runs the mock policy in-process (its ``predict_us``
 is printed next to the anchor policy's own time, so the policy work can be compared).
@@ -213,13 +215,16 @@ def drive(args: argparse.Namespace) -> None:
         log = open(Path(tmp) / "children.log", "wb")
         procs: list[subprocess.Popen[str]] = []
         try:
+            sock = Path(tmp) / "ata.sock"
             ata = spawn([str(args.ata), "serve", "--backend", "mock", "--preset", "none",
                          "--listen", "127.0.0.1:0", "--metrics-listen", "off", "--view-listen", "off",
                          "--openpi-listen", "127.0.0.1:0", "--openpi-preset", "libero",
-                         "--log", "warn", *args.serve_arg], log)
+                         "--ipc-listen", f"ipc://{sock}", "--log", "warn", *args.serve_arg], log)
             procs.append(ata)
-            at = read_until(ata, {"grpc": "listening on ", "openpi": "openpi websocket on ws://"})
+            at = read_until(ata, {"grpc": "listening on ", "openpi": "openpi websocket on ws://",
+                                  "ipc": "controller ipc on "})
             client = AtaClient(at["grpc"], timeout=20)
+            ipc = AtaClient(at["ipc"], timeout=20)
             client.wait_until_ready(20)
             info = client.describe().backend
             anchor = spawn([str(args.openpi_python), str(HERE), "--role", "anchor", "--shape",
@@ -269,17 +274,19 @@ def drive(args: argparse.Namespace) -> None:
                     raise RuntimeError(e) from e
 
             pre_encoded = b"".join(act_request_parts(images, PROMPT, state, step=0)[0])
+            grpc_act = client._unary_calls["Act"]
 
             def floor(n: int) -> tuple[list[float], list[float]]:  # grpc alone: no encoding, reply unread
                 us: list[float] = []
                 replies = []
                 for _ in range(n):
                     t0 = time.perf_counter()
-                    replies.append(client._act(pre_encoded, timeout=20))
+                    replies.append(grpc_act(pre_encoded, timeout=20))
                     us.append((time.perf_counter() - t0) * 1e6)
                 return us, [float(parse_act_response(r).guidance.timings.predict_us) for r in replies]
 
             episode = client.episode()
+            ipc_episode = ipc.episode()
             stream = client.stream()
             loop = asyncio.new_event_loop()
             asyncio.set_event_loop(loop)
@@ -310,6 +317,9 @@ def drive(args: argparse.Namespace) -> None:
                 "Episode.act (unary, in an episode)": timed(lambda i: episode.act(images, PROMPT, state)),
                 "EpisodeStream.act (bidirectional stream)": timed(lambda i: stream.act(images, PROMPT, state)),
                 "AsyncAtaClient.act (grpc.aio, stateless)": aio_block,
+                "AtaClient.act (stateless) -> ata serve IPC socket": timed(
+                    lambda i: ipc.act(images, PROMPT, state, step=i)),
+                "Episode.act over the IPC socket": timed(lambda i: ipc_episode.act(images, PROMPT, state)),
                 "ata_client 0.1 message path (stateless)": timed(message_path),
                 "floor: grpcio with a pre-encoded request, reply unread": floor,
             }
@@ -326,6 +336,8 @@ def drive(args: argparse.Namespace) -> None:
                     policy[name] += pol
             stream.end()
             episode.end()
+            ipc_episode.end()
+            ipc.close()
             loop.run_until_complete(aio.close())
             loop.close()
             client.close()

@@ -39,19 +39,36 @@ def py_mock() -> Iterator[tuple[MockPolicy, BackendServer]]:
 @pytest.fixture(scope="module")
 def ata_over_py_mock(
     ata_binary: Path, py_mock: tuple[MockPolicy, BackendServer], tmp_path_factory: pytest.TempPathFactory
-) -> Iterator[str]:
-    """`ata serve` (default guidance: openvla-libero-spatial) in front of the Python mock; yields its address."""
+) -> Iterator[dict[str, str]]:
+    """`ata serve` (default guidance: openvla-libero-spatial) in front of the Python mock, on gRPC and
+    on a controller IPC socket; yields the target of each (`grpc`, `ipc`)."""
     _, server = py_mock
     logs = tmp_path_factory.mktemp("ata-serve-py-mock")
-    with support.ata_serve(f"grpc://{server.target}", logs) as addr:
-        yield addr
+    sock = logs / "ata.sock"
+    with support.ata_serve(f"grpc://{server.target}", logs, "--ipc-listen", f"ipc://{sock}") as addr:
+        yield {"grpc": addr, "ipc": f"ipc://{sock}"}
 
 
-@pytest.fixture()
-def client(ata_over_py_mock: str, py_mock: tuple[MockPolicy, BackendServer]) -> Iterator[AtaClient]:
+@pytest.fixture(params=["grpc", "ipc"])
+def client(
+    request: pytest.FixtureRequest, ata_over_py_mock: dict[str, str], py_mock: tuple[MockPolicy, BackendServer]
+) -> Iterator[AtaClient]:
+    """An `AtaClient` to the middleware over each transport: every test using it runs over gRPC and over
+    the controller IPC socket (tests of the gRPC-only `Episode` stream use `grpc_client`)."""
     policy, _ = py_mock
     assert policy.wait_idle(10.0)  # nothing left running from an earlier test
     policy.clear()
-    with AtaClient(ata_over_py_mock, timeout=20.0) as c:
+    with AtaClient(ata_over_py_mock[request.param], timeout=20.0) as c:
+        c.wait_until_ready(10.0)
+        yield c
+
+
+@pytest.fixture()
+def grpc_client(ata_over_py_mock: dict[str, str], py_mock: tuple[MockPolicy, BackendServer]) -> Iterator[AtaClient]:
+    """An `AtaClient` to the middleware over gRPC."""
+    policy, _ = py_mock
+    assert policy.wait_idle(10.0)
+    policy.clear()
+    with AtaClient(ata_over_py_mock["grpc"], timeout=20.0) as c:
         c.wait_until_ready(10.0)
         yield c

@@ -22,6 +22,7 @@ from ata_client.errors import (
     NotFoundError,
     ResourceExhaustedError,
     UnavailableError,
+    UnimplementedError,
 )
 from ata_client.mock_server import MockPolicy, mock_actions
 from ata_client.types import ActResult, FailMode, GuidanceOverrides, Outcome, Strategy
@@ -147,9 +148,9 @@ def test_unary_episode(client: AtaClient, py_mock: Any) -> None:
         client.end_episode(ep.id)  # closed on leaving the block
 
 
-def test_stream_episode(client: AtaClient, py_mock: Any) -> None:
+def test_stream_episode(grpc_client: AtaClient, py_mock: Any) -> None:
     policy = py_mock[0]
-    with client.stream(GuidanceOverrides(**OVERRIDES)) as st:  # type: ignore[arg-type]
+    with grpc_client.stream(GuidanceOverrides(**OVERRIDES)) as st:  # type: ignore[arg-type]
         assert st.id and st.guidance is not None and st.guidance.attention_freq == "3"
         g = st.guidance
         n_att = n_pred = 0
@@ -179,14 +180,14 @@ def test_stream_episode(client: AtaClient, py_mock: Any) -> None:
     assert (s.steps, s.attention_steps, s.action_steps, s.errors) == (6, 2, 1, 1)
     assert s.strategy_steps == {"attention": 2, "action": 1}
     with pytest.raises(NotFoundError):
-        client.end_episode(st.id)
+        grpc_client.end_episode(st.id)
 
 
-def test_background_override(client: AtaClient, py_mock: Any) -> None:
+def test_background_override(grpc_client: AtaClient, py_mock: Any) -> None:
     """``background=(r, g, b)`` reaches the server: echoed in the guidance, and the masked-out
     patches of the guided frame are pulled towards it."""
     policy = py_mock[0]
-    with client.episode(**OVERRIDES, background=(0, 10, 255)) as ep:
+    with grpc_client.episode(**OVERRIDES, background=(0, 10, 255)) as ep:
         assert ep.guidance.background == (0, 10, 255)
         images, state, cams = step_inputs(0)
         res = ep.act(images, "pick up the red block", state, cams)
@@ -197,12 +198,12 @@ def test_background_override(client: AtaClient, py_mock: Any) -> None:
         far = seen[15 * 14 : 16 * 14, 0:14]
         assert far[..., 1].mean() < 140 and far[..., 2].mean() > 150, far.mean(axis=(0, 1))
     assert ep.summary is not None and ep.summary.strategy_steps == {"attention": 1}
-    with client.stream(background=[1, 2, 3]) as st:
+    with grpc_client.stream(background=[1, 2, 3]) as st:
         assert st.guidance is not None and st.guidance.background == (1, 2, 3)
 
 
-def test_stream_with_default_guidance_and_explicit_end(client: AtaClient, py_mock: Any) -> None:
-    st = client.stream()
+def test_stream_with_default_guidance_and_explicit_end(grpc_client: AtaClient, py_mock: Any) -> None:
+    st = grpc_client.stream()
     images, state, cams = step_inputs(0)
     res = st.act(images, "pick up the red block", state, cams, encoding="png")
     assert res.guidance.attention_scheduled and res.guidance.layer == 20  # openvla-libero-spatial: Freq 100, L 20
@@ -239,7 +240,7 @@ def test_explicit_steps_and_stateless_mode(client: AtaClient, py_mock: Any) -> N
     # the server's own check (the client API makes `step` a required argument of stateless act)
     parts, _ = client._act_parts(images, "", None, None, episode_id="", step=None, overrides=None, encoding=None)
     with pytest.raises(InvalidArgumentError, match="step: is required in stateless mode"):
-        client._call(client._act, b"".join(parts), 5.0)
+        client._unary("Act", parts, 5.0)
 
 
 @pytest.mark.parametrize("encoding", ["png", "jpeg"])
@@ -386,10 +387,10 @@ def test_backend_down(ata_binary: Path, tmp_path: Path) -> None:
             c.wait_until_ready(0.3)
 
 
-def test_stream_step_deadline_cancels_the_stream(client: AtaClient, py_mock: Any) -> None:
+def test_stream_step_deadline_cancels_the_stream(grpc_client: AtaClient, py_mock: Any) -> None:
     policy = py_mock[0]
     images, state, _ = step_inputs(0)
-    with client.stream(attention_freq="never", action_step=-1, timeout=5.0) as st:
+    with grpc_client.stream(attention_freq="never", action_step=-1, timeout=5.0) as st:
         assert st.act(images, "pick", state).guidance.step == 0
         policy.predict_latency_s = 1.0
         try:
@@ -438,3 +439,21 @@ def test_mock_server_process(ata_binary: Path, tmp_path: Path) -> None:
                 if t > 0:
                     sent = observation_from_proto(observation_to_proto(images, "pick up the red block", state, cams))
                     np.testing.assert_array_equal(res.actions, mock_actions(sent, 8, 7))
+
+
+def test_ipc_client_without_the_stream(ata_over_py_mock: dict[str, str], tmp_path: Path) -> None:
+    """Over the controller IPC socket: health is whether Describe answers, the gRPC-only stream and
+    channel are refused by name, a missing socket is UNAVAILABLE naming it."""
+    with AtaClient(ata_over_py_mock["ipc"], timeout=10.0) as c:
+        assert c.health()
+        with pytest.raises(UnimplementedError, match="Episode stream is gRPC only"):
+            c.stream()
+        with pytest.raises(InvalidArgumentError, match="no gRPC channel"):
+            _ = c.channel
+    missing = tmp_path / "none.sock"
+    with AtaClient(f"ipc://{missing}", timeout=2.0) as c:
+        with pytest.raises(UnavailableError, match=str(missing)):
+            c.describe()
+        assert not c.health()
+    with pytest.raises(ValueError, match="ipc:///absolute/path"):
+        AtaClient("ipc://relative.sock")

@@ -42,12 +42,15 @@ from typing import Any, Final
 import grpc
 import numpy.typing as npt
 
+from .controller_ipc import IpcChannel, ipc_target_path
 from .errors import (
     AtaError,
     DeadlineExceededError,
+    FailedPreconditionError,
     InternalError,
     InvalidArgumentError,
     UnavailableError,
+    UnimplementedError,
     error_for_code,
     from_rpc_error,
 )
@@ -62,7 +65,7 @@ from .types import (
     GuidanceOverrides,
     RobotState,
 )
-from .wire import act_request_parts, episode_act_bytes, episode_response_act, parse_act_response
+from .wire import Part, act_request_parts, episode_act_bytes, episode_response_act, parse_act_response
 
 __all__ = ["AtaClient", "Episode", "EpisodeStream"]
 
@@ -117,6 +120,13 @@ class AtaClient:
         self.encoding: Encoding = encoding
         self.jpeg_quality = jpeg_quality
         self.wait_for_ready = wait_for_ready
+        self._ipc: IpcChannel | None = None
+        ipc_path = ipc_target_path(target) if channel is None else None
+        if ipc_path is not None:
+            # A controller on the server's host: the same calls over ata's IPC framing.
+            self._ipc = IpcChannel(ipc_path)
+            self._owns_channel = False
+            return
         if channel is None:
             opts: list[tuple[str, Any]] = [
                 ("grpc.max_send_message_length", max_message_bytes),
@@ -128,14 +138,25 @@ class AtaClient:
             self._owns_channel = True
         else:
             self._owns_channel = False
-        self.channel: grpc.Channel = channel
+        self._channel: grpc.Channel = channel
         self.stub = ata_pb2_grpc.AtaServiceStub(channel)
-        # Act's hot path: the request is encoded by ata_client.wire and the reply read lazily, so
-        # grpc gets and returns bytes (interceptors on a supplied channel see them as bytes too).
-        self._act = channel.unary_unary("/ata.v1.AtaService/Act", _registered_method=True)
+        # The calls take and return bytes: the requests are encoded by ata_client.wire (Act) or
+        # protobuf, the replies decoded here (Act's lazily), so interceptors on a supplied
+        # channel see bytes too.
+        self._unary_calls = {
+            name: channel.unary_unary(f"/ata.v1.AtaService/{name}", _registered_method=True)
+            for name in ("Describe", "StartEpisode", "Act", "EndEpisode")
+        }
         self._episode = channel.stream_stream(
             "/ata.v1.AtaService/Episode", _registered_method=True
         )
+
+    @property
+    def channel(self) -> grpc.Channel:
+        """The gRPC channel (not for ``ipc://`` targets, which have none)."""
+        if self._ipc is not None:
+            raise InvalidArgumentError(f"{self.target}: an IPC client has no gRPC channel")
+        return self._channel
 
     # -- plumbing -------------------------------------------------------------------------------
 
@@ -173,14 +194,22 @@ class AtaClient:
             jpeg_quality=self.jpeg_quality,
         )
 
-    def _act_raw(self, request: bytes, timeout: Timeout) -> ActResult:
-        return parse_act_response(self._call(self._act, request, timeout))
+    def _unary(self, name: str, parts: list[Part], timeout: Timeout) -> bytes:
+        """One unary call with the encoded request ``parts``: its encoded reply."""
+        if self._ipc is not None:
+            return self._ipc.call(name, parts, self._timeout(timeout))
+        request = parts[0] if len(parts) == 1 else b"".join(parts)
+        return bytes(self._call(self._unary_calls[name], request, timeout))
+
+    def _act_raw(self, parts: list[Part], timeout: Timeout) -> ActResult:
+        return parse_act_response(self._unary("Act", parts, timeout))
 
     # -- calls ----------------------------------------------------------------------------------
 
     def describe(self, *, timeout: Timeout = DEFAULT) -> Description:
         """What the backend expects, the default guidance, the server's limits."""
-        return Description.from_proto(self._call(self.stub.Describe, ata_pb2.DescribeRequest(), timeout))
+        reply = self._unary("Describe", [b""], timeout)
+        return Description.from_proto(ata_pb2.DescribeResponse.FromString(reply))
 
     def episode(
         self, overrides: GuidanceOverrides | None = None, *, timeout: Timeout = DEFAULT, **override_fields: Any
@@ -194,7 +223,9 @@ class AtaClient:
         req = ata_pb2.StartEpisodeRequest()
         if ov is not None:
             req.overrides.CopyFrom(ov.to_proto())
-        resp = self._call(self.stub.StartEpisode, req, timeout)
+        resp = ata_pb2.StartEpisodeResponse.FromString(
+            self._unary("StartEpisode", [req.SerializeToString()], timeout)
+        )
         return Episode(self, resp.episode_id, GuidanceConfig.from_proto(resp.guidance))
 
     #: Same as :meth:`episode`.
@@ -217,7 +248,7 @@ class AtaClient:
         parts, _ = self._act_parts(
             images, instruction, state, cameras, episode_id="", step=step, overrides=overrides, encoding=encoding
         )
-        return self._act_raw(b"".join(parts), timeout)
+        return self._act_raw(parts, timeout)
 
     def act_in(
         self,
@@ -237,11 +268,12 @@ class AtaClient:
         parts, _ = self._act_parts(
             images, instruction, state, cameras, episode_id=episode_id, step=step, overrides=None, encoding=encoding
         )
-        return self._act_raw(b"".join(parts), timeout)
+        return self._act_raw(parts, timeout)
 
     def end_episode(self, episode_id: str, *, timeout: Timeout = DEFAULT) -> EpisodeSummary:
         """Close an episode by id and return its summary."""
-        resp = self._call(self.stub.EndEpisode, ata_pb2.EndEpisodeRequest(episode_id=episode_id), timeout)
+        request = ata_pb2.EndEpisodeRequest(episode_id=episode_id).SerializeToString()
+        resp = ata_pb2.EndEpisodeResponse.FromString(self._unary("EndEpisode", [request], timeout))
         return EpisodeSummary.from_proto(resp.summary)
 
     def stream(
@@ -258,6 +290,11 @@ class AtaClient:
         the stream is cancelled (its answers would be out of step) and ``DeadlineExceededError``
         is raised.  ``stream_timeout`` is a gRPC deadline on the whole stream.
         """
+        if self._ipc is not None:
+            raise UnimplementedError(
+                f"{self.target}: the Episode stream is gRPC only; over IPC use episode() (its act is "
+                "as cheap per step)"
+            )
         ov = _overrides(overrides, override_fields)
         s = EpisodeStream(self, ov, step_timeout=self._timeout(timeout), stream_timeout=stream_timeout)
         s.open()
@@ -265,7 +302,14 @@ class AtaClient:
 
     def health(self, service: str = "", *, timeout: Timeout = DEFAULT) -> bool:
         """``grpc.health.v1`` check: True when the server (``service=""``) or ``ata.v1.AtaService``
-        reports SERVING (the middleware reports SERVING only while its backend answers ``Info``)."""
+        reports SERVING (the middleware reports SERVING only while its backend answers ``Info``).
+        Over IPC (no health service there): whether ``Describe`` answers."""
+        if self._ipc is not None:
+            try:
+                self.describe(timeout=timeout)
+            except (UnavailableError, DeadlineExceededError, FailedPreconditionError):
+                return False
+            return True
         from grpc_health.v1 import health_pb2, health_pb2_grpc
 
         stub = health_pb2_grpc.HealthStub(self.channel)
@@ -291,8 +335,10 @@ class AtaClient:
             time.sleep(min(0.05, max(left, 0.0)))
 
     def close(self) -> None:
-        if self._owns_channel:
-            self.channel.close()
+        if self._ipc is not None:
+            self._ipc.close()
+        elif self._owns_channel:
+            self._channel.close()
 
     def __enter__(self) -> AtaClient:
         return self
