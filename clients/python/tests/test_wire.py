@@ -184,13 +184,13 @@ def test_malformed_replies() -> None:
 # -- against the middleware --------------------------------------------------------------------
 
 
-def test_async_client(client: AtaClient, py_mock: Any) -> None:
+def test_async_client(grpc_client: AtaClient, py_mock: Any) -> None:
     policy, _ = py_mock
     images = support.frames(5, {"agentview": (224, 224), "wrist": (224, 224)})
     state = support.robot_state(0)
 
     async def go() -> None:
-        async with AsyncAtaClient(client.target, timeout=20.0) as c:
+        async with AsyncAtaClient(grpc_client.target, timeout=20.0) as c:
             desc = await c.describe()
             assert desc.backend.cameras
             res = await c.act(images, "lift", state, step=5, overrides=GuidanceOverrides(preset="none"))
@@ -210,7 +210,7 @@ def test_async_client(client: AtaClient, py_mock: Any) -> None:
     asyncio.run(go())
 
 
-def test_supplied_channel_with_an_interceptor(client: AtaClient, py_mock: Any) -> None:
+def test_supplied_channel_with_an_interceptor(grpc_client: AtaClient, py_mock: Any) -> None:
     import grpc
 
     seen: list[tuple[str, type]] = []
@@ -220,7 +220,7 @@ def test_supplied_channel_with_an_interceptor(client: AtaClient, py_mock: Any) -
             seen.append((details.method, type(request)))
             return continuation(details, request)
 
-    channel = grpc.intercept_channel(grpc.insecure_channel(client.target), Record())
+    channel = grpc.intercept_channel(grpc.insecure_channel(grpc_client.target), Record())
     with AtaClient(channel=channel, timeout=20.0) as c:
         images = support.frames(6, {"agentview": (224, 224), "wrist": (224, 224)})
         res = c.act(images, "lift", step=0, overrides=GuidanceOverrides(preset="none"))
