@@ -16,7 +16,9 @@
 
 Variants: :meth:`AtaClient.stream` runs an episode over one bidirectional ``Episode`` stream
 (same ``act``/``summary`` API); :meth:`AtaClient.act` without an episode is the stateless mode
-(the caller passes the step index, e.g. replicas behind a load balancer).
+(the caller passes the step index, e.g. replicas behind a load balancer).  A controller on the
+server's host passes ``"ipc:///path/to.sock"`` (``ata serve --ipc-listen``): the same calls on a
+Unix socket without HTTP/2 (:mod:`ata_client.controller_ipc`; no ``Episode`` stream there).
 
 ``act`` is written straight to the wire (:mod:`ata_client.wire`: the request encoded as bytes with
 one copy of a raw frame, the reply's actions read from its packed floats and the guidance report
