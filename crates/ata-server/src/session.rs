@@ -245,6 +245,32 @@ mod tests {
     }
 
     #[test]
+    fn summary_sums_the_reported_microseconds_and_counts_strategies() {
+        use crate::report::{Strategy, StrategyReport};
+        let step = |micros_and_nanos: u64, applied: &[Strategy]| StepReport {
+            step: 0,
+            plan: ata_guidance::StepPlan::default(),
+            layer: 0,
+            strategies: applied.iter().map(|&s| StrategyReport::applied(s, "front")).collect(),
+            timings: Timings {
+                total: Duration::from_nanos(micros_and_nanos),
+                ..Timings::default()
+            },
+        };
+        let mut summary = Summary::default();
+        // Each call reports 10 µs (10.9 truncated); the sum is 30 µs, not 32.7.
+        for applied in [&[Strategy::Attention][..], &[Strategy::Attention, Strategy::Action], &[]] {
+            summary.add(Ok(&step(10_900, applied)));
+        }
+        assert_eq!(summary.timings.total, Duration::from_micros(30));
+        assert_eq!((summary.steps, summary.guided_steps), (3, 2));
+        assert_eq!(
+            summary.applied_steps.into_iter().collect::<Vec<_>>(),
+            vec![(Strategy::Attention, 2), (Strategy::Action, 1)]
+        );
+    }
+
+    #[test]
     fn cap_not_found_and_steps() {
         let store = SessionStore::new(2, Duration::from_secs(60));
         let a = store.start(guidance()).unwrap();
