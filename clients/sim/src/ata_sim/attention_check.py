@@ -42,7 +42,7 @@ import torch
 from .evaluate import peak_cells, seed_list
 from .policy import Block, load_policy, preprocess_image, state_vector, tokenize
 
-__all__ = ["check_suite", "every_query", "main", "split_by_attention"]
+__all__ = ["check_layers", "check_suite", "every_query", "main", "split_by_attention"]
 
 
 def _nearest(r: int, c: int, centres: np.ndarray, uv: np.ndarray, names: list[str]) -> str:
@@ -109,6 +109,25 @@ def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict
     return {"episodes": n, "peak_on_target": on_target / max(n, 1), "mass_near_target": near_mass / max(n, 1),
             "uniform_mass": 9.0 / (g * g), "per_seed": per_seed,
             "peak_rank": peak_rank}
+
+
+def check_layers(weights: Path, suite: str, seeds: list[int]) -> list[float]:
+    """Per layer: the share of ``seeds`` whose first-frame probe attention (head mean over the
+    image patches) peaks on the target, in one pass over the frames."""
+    model, _ = load_policy(weights)
+    cfg = model.cfg
+    g, patch = cfg.grid, cfg.image_size / cfg.grid
+    centres = (np.arange(g) + 0.5) * patch - 0.5
+    hits = np.zeros(cfg.layers)
+    n = 0
+    for _, inputs, names, uv, target in _first_frames(cfg, suite, seeds):
+        with torch.no_grad():
+            _, rows = model.forward_raw(*inputs)
+        for layer in range(cfg.layers):
+            att = rows[0, layer].mean(dim=0)[: g * g].numpy().reshape(g, g)
+            hits[layer] += _target_peak_rank(att, centres, uv, names, target, k=1) == "1"
+        n += 1
+    return [float(h / max(n, 1)) for h in hits]
 
 
 def every_query(weights: Path, suite: str, seeds: list[int]) -> list[tuple[str, float, int]]:
@@ -211,6 +230,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="with --run: split by which of the 3 highest attention peaks is on the target")
     ap.add_argument("--every-query", action="store_true",
                     help="score every layer's map of every query token, not only the probe's")
+    ap.add_argument("--all-layers", action="store_true",
+                    help="one table: the probe's peak-on-target share at every layer")
     args = ap.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     torch.set_num_threads(1)
@@ -218,6 +239,16 @@ def main(argv: list[str] | None = None) -> None:
         seeds = seed_list(args.seeds, args.episodes)
     except ValueError as e:
         ap.error(str(e))
+    if args.all_layers:
+        suites = [s.strip() for s in args.suites.split(",") if s.strip()]
+        shares = {suite: check_layers(args.weights, suite, seeds) for suite in suites}
+        layers = len(next(iter(shares.values())))
+        print(f"attention peak on the target %, first frame of {len(seeds)} {args.seeds} seeds of {args.weights}")
+        print("| Suite | " + " | ".join(f"layer {i}" for i in range(layers)) + " |")
+        print("|---|" + "---|" * layers)
+        for suite, row in shares.items():
+            print(f"| {suite} | " + " | ".join(f"{100 * v:.1f}" for v in row) + " |")
+        return
     if args.every_query:
         for suite in [s.strip() for s in args.suites.split(",") if s.strip()]:
             print(f"\n{suite}, first frame of {len(seeds)} {args.seeds} seeds of {args.weights}:")

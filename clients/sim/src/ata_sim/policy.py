@@ -33,12 +33,15 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
 
 from .encoding import PolicyConfig, preprocess_image, state_vector, tokenize
+
+if TYPE_CHECKING:
+    from .backbone import BackboneVla
 
 __all__ = [
     "PolicyConfig",
@@ -214,7 +217,7 @@ class VlaPolicy(nn.Module):
 # Weights on disk: safetensors with the config (and training facts) in the metadata.
 
 
-def save_policy(model: VlaPolicy, path: Path, info: dict[str, Any] | None = None) -> None:
+def save_policy(model: VlaPolicy | BackboneVla, path: Path, info: dict[str, Any] | None = None) -> None:
     """Write the weights as safetensors; ``config`` and ``info`` (JSON) go into the metadata."""
     from safetensors.torch import save_file
 
@@ -224,8 +227,10 @@ def save_policy(model: VlaPolicy, path: Path, info: dict[str, Any] | None = None
     save_file(tensors, str(path), metadata=meta)
 
 
-def load_policy(path: Path) -> tuple[VlaPolicy, dict[str, Any]]:
-    """Load a :func:`save_policy` file (eval mode) and its ``info`` metadata."""
+def load_policy(path: Path) -> tuple[Any, dict[str, Any]]:
+    """Load a :func:`save_policy` file (eval mode) and its ``info`` metadata: a
+    :class:`VlaPolicy`, or an :class:`ata_sim.backbone.BackboneVla` when the config says
+    ``"arch": "backbone"``."""
     from safetensors import safe_open
     from safetensors.torch import load_file
 
@@ -236,6 +241,14 @@ def load_policy(path: Path) -> tuple[VlaPolicy, dict[str, Any]]:
         meta = f.metadata() or {}
     if "config" not in meta:
         raise ValueError(f"weights: {path} has no 'config' metadata (not written by ata_sim.policy.save_policy)")
+    if json.loads(meta["config"]).get("arch") == "backbone":
+        from .backbone import BackboneConfig, BackboneVla
+
+        bcfg = BackboneConfig.from_json(meta["config"])
+        assert isinstance(bcfg, BackboneConfig)
+        vla = BackboneVla(bcfg)
+        vla.load_state_dict(load_file(str(path)))
+        return vla.eval(), json.loads(meta.get("info", "{}"))
     cfg = PolicyConfig.from_json(meta["config"])
     model = VlaPolicy(cfg)
     model.load_state_dict(load_file(str(path)))

@@ -1,0 +1,80 @@
+"""The backbone VLA (ata_sim.backbone): grounding data, pretraining, finetuning, export."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+ort = pytest.importorskip("onnxruntime")
+# torch's lazy import of triton (AdamW, ONNX export) crashes once Mesa's EGL is loaded: load it first
+pytest.importorskip("torch._dynamo")
+from test_policy import write_demos  # noqa: E402
+
+from ata_sim.backbone import BackboneVla  # noqa: E402
+from ata_sim.export import TOLERANCE, export_onnx  # noqa: E402
+from ata_sim.finetune import main as finetune_main  # noqa: E402
+from ata_sim.grounding import (  # noqa: E402
+    ANSWERS,
+    COUNT0,
+    LOC,
+    GroundingSet,
+    load_grounding,
+    render_set,
+    sample_questions,
+    save_grounding,
+)
+from ata_sim.policy import load_policy  # noqa: E402
+from ata_sim.pretrain import main as pretrain_main  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def frames() -> GroundingSet:
+    """Eight rendered grounding frames (one env per process: a second GL context here crashes)."""
+    return render_set(8, 500000, log_every=0)
+
+
+def test_grounding_questions_are_answerable(tmp_path: Path, frames: GroundingSet) -> None:
+    data = frames
+    assert data.images.shape == (8, 64, 64, 3) and (data.shape >= 0).sum(axis=1).min() >= 1
+    save_grounding(data, tmp_path / "g.npz")
+    again = load_grounding([tmp_path / "g.npz"])
+    np.testing.assert_array_equal(again.images, data.images)
+    texts, answers, uv = sample_questions(data, np.arange(8).repeat(15), np.random.default_rng(0))
+    assert len(texts) == 120 and answers.min() >= 0 and answers.max() < ANSWERS
+    where = np.isfinite(uv).all(axis=1)
+    assert where.any() and (answers[where] < LOC + 64).all() and (answers[~where] >= COUNT0 - 2).all()
+    assert any(t.startswith("pick up the ") for t in texts)
+
+
+def test_pretrain_finetune_export_run(tmp_path: Path, frames: GroundingSet) -> None:
+    data = frames
+    save_grounding(data, tmp_path / "g.npz")
+    bb = tmp_path / "bb.safetensors"
+    pretrain_main(["--data", str(tmp_path / "g.npz"), "--val", str(tmp_path / "g.npz"), "--out", str(bb),
+                   "--steps", "3", "--batch", "8", "--warmup", "1", "--d-model", "32", "--layers", "2",
+                   "--expert-layers", "1", "--log-every", "1"])
+    model, info = load_policy(bb)
+    assert isinstance(model, BackboneVla) and info["trained_steps"] == 3 and "where" in info["val_accuracy"]
+    demos = tmp_path / "demos"
+    write_demos(demos, camera=True)
+    ft = tmp_path / "ft.safetensors"
+    finetune_main(["--init", str(bb), "--demos", str(demos), "--out", str(ft), "--steps", "3", "--batch", "8",
+                   "--warmup", "1", "--val-episodes", "1", "--log-every", "1", "--guided-prob", "0.5",
+                   "--cone-prob", "0.5"])
+    tuned, finfo = load_policy(ft)
+    assert isinstance(tuned, BackboneVla) and finfo["trained_steps"] == 3
+    # frozen backbone: its weights are the pretrained ones; the expert learned
+    before, after = model.state_dict(), tuned.state_dict()
+    assert torch.equal(before["blocks.0.attn.qkv.weight"], after["blocks.0.attn.qkv.weight"])
+    assert not torch.equal(before["head.weight"], after["head.weight"])
+    assert 0 < tuned.cfg.action_scale[0] <= 0.01 + 1e-6
+    diff = export_onnx(tuned, tmp_path / "ft.onnx")
+    assert diff <= TOLERANCE
+    sess = ort.InferenceSession(str(tmp_path / "ft.onnx"), providers=["CPUExecutionProvider"])
+    shapes = {o.name: o.shape for o in sess.get_outputs()}
+    assert shapes["attention"] == [1, 2, 4, 81] and shapes["actions"] == [1, 4, 4]
+    meta = sess.get_modelmeta().custom_metadata_map
+    assert meta["ata.num_layers"] == "2" and meta["ata.camera.front.token_offset"] == "0"
