@@ -38,7 +38,8 @@ def finetune(model: BackboneVla, data: DemoSet, *, steps: int, batch: int = 64, 
              backbone_lr_scale: float = 0.0, warmup: int = 100, shift: int = 4, seed: int = 0,
              aux_weight: float = 1.0, guided_prob: float = 0.0, cone_prob: float = 0.0, attn_layer: int = -1,
              val_episodes: int = 10, out: Path | None = None, save_every: int = 500, log_every: int = 100,
-             info: dict[str, Any] | None = None, max_seconds: float = 0.0) -> tuple[BackboneVla, dict[str, Any]]:
+             info: dict[str, Any] | None = None, max_seconds: float = 0.0,
+             read_layer: int | None = None) -> tuple[BackboneVla, dict[str, Any]]:
     if steps < 1:
         raise ValueError(f"steps: must be >= 1, got {steps}")
     torch.manual_seed(seed)
@@ -46,7 +47,9 @@ def finetune(model: BackboneVla, data: DemoSet, *, steps: int, batch: int = 64, 
     rng = np.random.default_rng(seed)
     # the data's action / state normalisation goes into the model (as ata_sim.train does)
     cfg = normalised(model.cfg, data)
-    tuned = BackboneVla(replace(cfg))  # type: ignore[arg-type]
+    if read_layer is not None:  # which backbone layer the (still untrained) expert reads
+        cfg = replace(cfg, read_layer=read_layer)  # type: ignore[call-arg]
+    tuned = BackboneVla(cfg)  # type: ignore[arg-type]
     state = {k: v for k, v in model.state_dict().items()
              if k not in ("action_scale", "action_offset", "state_offset", "state_scale")}
     tuned.load_state_dict(state, strict=False)
@@ -120,7 +123,8 @@ def finetune(model: BackboneVla, data: DemoSet, *, steps: int, batch: int = 64, 
     summary: dict[str, Any] = {"stage": "finetune", "seed": seed, "steps": steps, "batch": batch, "lr": lr,
                                "backbone_lr_scale": backbone_lr_scale, "guided_prob": guided_prob,
                                "cone_prob": cone_prob, "attn_layer": layer, "episodes": data.episodes,
-                               "frames": len(data), "val_episodes": sorted(int(e) for e in val_eps), **(info or {})}
+                               "read_layer": model.cfg.read_index, "frames": len(data),
+                               "val_episodes": sorted(int(e) for e in val_eps), **(info or {})}
     t0 = time.monotonic()
     running, done = 0.0, 0
     model.train()
@@ -192,6 +196,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--save-every", type=int, default=500)
     ap.add_argument("--log-every", type=int, default=100)
     ap.add_argument("--max-minutes", type=float, default=0.0)
+    ap.add_argument("--read-layer", type=int, default=None,
+                    help="backbone layer the expert cross-attends to (default: the pretrained config's)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     model, prev = load_policy(args.init)
@@ -206,7 +212,7 @@ def main(argv: list[str] | None = None) -> None:
                           seed=args.seed, aux_weight=args.aux_weight, guided_prob=args.guided_prob,
                           cone_prob=args.cone_prob, attn_layer=args.attn_layer, val_episodes=args.val_episodes,
                           out=args.out, save_every=args.save_every, log_every=args.log_every,
-                          max_seconds=60.0 * args.max_minutes,
+                          max_seconds=60.0 * args.max_minutes, read_layer=args.read_layer,
                           info={"command": command, "threads": args.threads,
                                 "pretrain": {k: prev.get(k) for k in ("steps", "trained_steps", "train_seconds",
                                                                       "val_accuracy", "frames")}})
