@@ -25,17 +25,6 @@ pub trait ObservationSource: Send {
     async fn decode(self, info: &BackendInfo) -> Result<Observation, ServeError>;
 }
 
-/// An observation already decoded (tests, in-process callers): only checked against the
-/// backend's cameras.
-#[async_trait::async_trait]
-impl ObservationSource for Observation {
-    async fn decode(self, info: &BackendInfo) -> Result<Observation, ServeError> {
-        ata_proto::convert::check_observation(&self, info)
-            .map_err(|e| ServeError::from_field(e, "observation"))?;
-        Ok(self)
-    }
-}
-
 enum ProbeFailure {
     Timeout(Duration),
     Backend(BackendError),

@@ -100,8 +100,7 @@ impl Timings {
     /// Each stage truncated to whole microseconds, as the wire reports it; sums of these
     /// equal the sums of the reported per-call figures.
     pub fn whole_micros(&self) -> Timings {
-        let us =
-            |d: Duration| Duration::from_micros(d.as_micros().min(u128::from(u64::MAX)) as u64);
+        let us = |d: Duration| Duration::from_micros(whole_micros(d));
         Timings {
             decode: us(self.decode),
             probe: us(self.probe),
@@ -110,6 +109,11 @@ impl Timings {
             total: us(self.total),
         }
     }
+}
+
+/// `d` in whole microseconds (truncated), as every transport reports durations.
+pub fn whole_micros(d: Duration) -> u64 {
+    u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
 }
 
 /// What guidance did on one step.

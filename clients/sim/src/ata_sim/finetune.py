@@ -27,9 +27,9 @@ import numpy as np
 import torch
 
 from .backbone import BackboneVla
-from .guided_aug import attention_masks, blend, cone_masks
+from .guided_aug import attention_masks, blend
 from .policy import load_policy, save_policy, tokenize
-from .train import DemoSet, _normalise, augment, load_demos, normalised
+from .train import DemoSet, _normalise, augment, cone_guided, load_demos, normalised
 
 __all__ = ["finetune", "main"]
 
@@ -93,17 +93,7 @@ def finetune(model: BackboneVla, data: DemoSet, *, steps: int, batch: int = 64, 
                 _, rows, _ = model.backbone(_normalise(x[pick], model.cfg), ids[pick])
             out = out.clone()
             out[pick] = blend(x[pick], attention_masks(rows, layer, model.cfg.grid, h, w))
-        pick = torch.rand(n, generator=gen) < cone_prob
-        ep = data.episode_of[idx]
-        pick &= torch.from_numpy(np.isfinite(data.cam_to_world[ep]).all(axis=(1, 2)))
-        if bool(pick.any()):
-            sel, sel_ep = idx[pick.numpy()], ep[pick.numpy()]
-            m = cone_masks(torch.from_numpy(data.states[sel, :3]), torch.from_numpy(data.quats[sel]),
-                           torch.from_numpy(data.camera_k[sel_ep]), torch.from_numpy(data.cam_to_world[sel_ep]),
-                           h, w, shift_px=moved[pick])
-            out = out.clone() if out is x else out
-            out[pick] = blend(out[pick], m)
-        return out
+        return cone_guided(out, x, data, idx, moved, cone_prob, gen)
 
     def val_loss() -> float:
         model.eval()

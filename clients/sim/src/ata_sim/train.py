@@ -96,6 +96,24 @@ class DemoSet:
         return self.actions[start[:, None] + steps]
 
 
+def cone_guided(out: torch.Tensor, x: torch.Tensor, data: DemoSet, idx: npt.NDArray[np.int64],
+                moved: torch.Tensor, prob: float, gen: torch.Generator) -> torch.Tensor:
+    """``out`` (a batch of ``x``, maybe already guided) with a random share ``prob`` of the frames
+    whose episode has camera params greyed out by the action cone, as ``ata serve`` would."""
+    n, _, h, w = x.shape
+    pick = torch.rand(n, generator=gen) < prob
+    ep = data.episode_of[idx]
+    pick &= torch.from_numpy(np.isfinite(data.cam_to_world[ep]).all(axis=(1, 2)))
+    if bool(pick.any()):
+        sel, sel_ep = idx[pick.numpy()], ep[pick.numpy()]
+        m = cone_masks(torch.from_numpy(data.states[sel, :3]), torch.from_numpy(data.quats[sel]),
+                       torch.from_numpy(data.camera_k[sel_ep]), torch.from_numpy(data.cam_to_world[sel_ep]),
+                       h, w, shift_px=moved[pick])
+        out = out.clone() if out is x else out
+        out[pick] = blend(out[pick], m)
+    return out
+
+
 def load_demos(paths: list[Path], image_size: int) -> DemoSet:
     """Read successful episodes from ``*.npz`` files (directories are globbed)."""
     files: list[Path] = []
@@ -339,17 +357,7 @@ def train(
             model.train(was_training)
             out = out.clone()
             out[pick] = blend(x[pick], attention_masks(rows, layer, cfg.grid, h, w))
-        pick = torch.rand(n, generator=gen) < cone_prob
-        ep = data.episode_of[idx]
-        pick &= torch.from_numpy(np.isfinite(data.cam_to_world[ep]).all(axis=(1, 2)))
-        if bool(pick.any()):
-            sel, sel_ep = idx[pick.numpy()], ep[pick.numpy()]
-            m = cone_masks(torch.from_numpy(data.states[sel, :3]), torch.from_numpy(data.quats[sel]),
-                           torch.from_numpy(data.camera_k[sel_ep]), torch.from_numpy(data.cam_to_world[sel_ep]),
-                           h, w, shift_px=moved[pick])
-            out = out.clone() if out is x else out
-            out[pick] = blend(out[pick], m)
-        return out
+        return cone_guided(out, x, data, idx, moved, cone_prob, gen)
 
     def attention_only_loss() -> torch.Tensor:
         """The localisation term on a batch of ``attn_data`` (shift/jitter augmented)."""

@@ -65,8 +65,7 @@ impl AtaServiceImpl {
         &self,
         r: &pb::StartEpisodeRequest,
     ) -> Result<(Arc<Session>, pb::StartEpisodeResponse), ServeError> {
-        let overrides = overrides_from_proto(r.overrides.as_ref())
-            .map_err(|e| ServeError::from_field(e, "overrides"))?;
+        let overrides = overrides_from_proto(r.overrides.as_ref())?;
         let s = self.app.start_episode(overrides.as_ref())?;
         let started = pb::StartEpisodeResponse {
             episode_id: s.id.clone(),
@@ -75,14 +74,16 @@ impl AtaServiceImpl {
         Ok((s, started))
     }
 
-    /// A unary `Act` (gRPC or IPC): admitted under `max_in_flight`, answered by `deadline`.
+    /// One `Act` (unary over gRPC or IPC, or a stream's step in `open`): admitted under
+    /// `max_in_flight`, answered by `deadline`.
     pub(crate) async fn act_within(
         &self,
         r: pb::ActRequest,
+        open: Option<&Arc<Session>>,
         deadline: Option<(Instant, Duration)>,
     ) -> Result<pb::ActResponse, ServeError> {
         let _permit = self.admit()?;
-        bounded(deadline, self.act_once(r, None)).await
+        bounded(deadline, self.act_once(r, open)).await
     }
 
     /// `Describe`'s reply.
@@ -102,7 +103,7 @@ impl AtaServiceImpl {
         &self.app.metrics
     }
 
-    /// One `Act` (unary, or a stream's step in `open`).
+    /// One admitted `Act`: the wire request to the app's domain call and back.
     async fn act_once(
         &self,
         r: pb::ActRequest,
@@ -110,8 +111,7 @@ impl AtaServiceImpl {
     ) -> Result<pb::ActResponse, ServeError> {
         let observation =
             r.observation.ok_or_else(|| ServeError::invalid("observation", "is required"))?;
-        let overrides = overrides_from_proto(r.overrides.as_ref())
-            .map_err(|e| ServeError::from_field(e, "overrides"))?;
+        let overrides = overrides_from_proto(r.overrides.as_ref())?;
         let episode = match open {
             Some(s) => Episode::Open(s),
             None => Episode::by_id(&r.episode_id),
@@ -153,7 +153,7 @@ impl AtaService for AtaServiceImpl {
         let episode = ata_backend_core::clip(&r.episode_id);
         let span = tracing::info_span!("act", %episode, step = ?r.step);
         let start = Instant::now();
-        let result = self.act_within(r, deadline).instrument(span.clone()).await;
+        let result = self.act_within(r, None, deadline).instrument(span.clone()).await;
         span.in_scope(|| {
             tracing::debug!(
                 ok = result.is_ok(),
@@ -175,7 +175,7 @@ impl AtaService for AtaServiceImpl {
         let this = self.clone();
         let span = tracing::info_span!("episode_stream");
         tokio::spawn(async move { this.run_stream(inbound, tx).await }.instrument(span));
-        self.app.metrics.count("Episode", &Ok::<(), ServeError>(()));
+        self.app.metrics.request("Episode", tonic::Code::Ok);
         Ok(Response::new(ReceiverStream::new(rx)))
     }
 
@@ -259,15 +259,10 @@ impl AtaServiceImpl {
     /// Ends the stream's episode and sends `Ended` (or the error).
     async fn end_stream_episode(&self, session: Option<Arc<Session>>, tx: &Tx) {
         let Some(s) = session else { return };
-        let reply = self
-            .app
-            .end_episode(&s.id)
-            .map(|summary| {
-                event(Out::Ended(pb::EndEpisodeResponse {
-                    summary: Some(summary_to_proto(&summary, &s.id)),
-                }))
-            })
-            .unwrap_or_else(|e| Err(e.to_status()));
+        let reply = match self.end_reply(&s.id) {
+            Ok(ended) => event(Out::Ended(ended)),
+            Err(e) => Err(e.to_status()),
+        };
         let _ = tx.send(reply).await;
     }
 
@@ -290,11 +285,8 @@ impl AtaServiceImpl {
                 // Half-close ends the episode; a broken stream just stops.
                 Ok(None) => {
                     if let Some(s) = session.take()
-                        && let Ok(summary) = self.app.end_episode(&s.id)
+                        && let Ok(ended) = self.end_reply(&s.id)
                     {
-                        let ended = pb::EndEpisodeResponse {
-                            summary: Some(summary_to_proto(&summary, &s.id)),
-                        };
                         let _ = tx.send(event(Out::Ended(ended))).await;
                     }
                     Next::Stop
@@ -346,10 +338,7 @@ impl AtaServiceImpl {
             *session = self.open_stream_episode(&pb::StartEpisodeRequest::default(), tx).await;
         }
         let Some(s) = session.as_ref() else { return Next::Stop };
-        let result = match self.admit() {
-            Ok(_permit) => self.act_once(act, Some(s)).await,
-            Err(e) => Err(e),
-        };
+        let result = self.act_within(act, Some(s), None).await;
         self.app.metrics.count("Episode.act", &result);
         let reply = match result {
             Ok(r) => Out::Act(r),

@@ -54,7 +54,7 @@ impl ControllerFrames {
             }
             method::ACT => {
                 let r = decode::<pb::ActRequest>(body)?;
-                let result = s.act_within(r, deadline.map(deadline_after)).await;
+                let result = s.act_within(r, None, deadline.map(deadline_after)).await;
                 ("ipc.Act", result.map(|m| m.encode_to_vec()))
             }
             method::END_EPISODE => {

@@ -10,7 +10,7 @@ use ata_proto::v1 as pb;
 
 use crate::app::{ActCall, App, Episode};
 use crate::error::{ServeError, code_label};
-use crate::report::{StepReport, Strategy};
+use crate::report::{StepReport, Strategy, whole_micros};
 use crate::session::Session;
 use crate::transport::decode::Decoder;
 
@@ -29,7 +29,7 @@ fn s(k: &str, v: Value) -> (Value, Value) {
 }
 
 fn micros(d: std::time::Duration) -> Value {
-    Value::from(u64::try_from(d.as_micros()).unwrap_or(u64::MAX))
+    Value::from(whole_micros(d))
 }
 
 /// What guidance did on one step, as the reply's `"ata"` entry.

@@ -1,19 +1,14 @@
 //! The controller-facing messages of `ata.v1` to and from the server's domain types (the
 //! backend-facing ones and observations convert in `ata_proto::convert`).
 
-use std::time::Duration;
-
 use ata_backend_core::GuidanceError;
 use ata_proto::v1 as pb;
 
 use crate::app::Description;
-use crate::report::{Outcome, StepOutput, StepReport, Strategy, Timings};
+use crate::error::ServeError;
+use crate::report::{Outcome, StepOutput, StepReport, Strategy, Timings, whole_micros};
 use crate::session::Summary;
 use crate::settings::{FailMode, Guidance, Overrides, freq_text};
-
-fn us(d: Duration) -> u64 {
-    u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
-}
 
 /// A strategy's wire enum.
 pub fn strategy_to_proto(s: Strategy) -> pb::Strategy {
@@ -35,11 +30,11 @@ fn outcome_to_proto(o: Outcome) -> pb::Outcome {
 /// Stage timings, whole microseconds.
 pub fn timings_to_proto(t: &Timings) -> pb::StageTimings {
     pb::StageTimings {
-        decode_us: us(t.decode),
-        probe_us: us(t.probe),
-        mask_us: us(t.mask),
-        predict_us: us(t.predict),
-        total_us: us(t.total),
+        decode_us: whole_micros(t.decode),
+        probe_us: whole_micros(t.probe),
+        mask_us: whole_micros(t.mask),
+        predict_us: whole_micros(t.predict),
+        total_us: whole_micros(t.total),
     }
 }
 
@@ -155,11 +150,11 @@ fn background_from_proto(v: &[u32]) -> Result<Option<[u8; 3]>, GuidanceError> {
     }
 }
 
-/// Overrides from the wire, when set.
+/// Overrides from the wire, when set (errors name `overrides.<field>`).
 pub fn overrides_from_proto(
     o: Option<&pb::GuidanceOverrides>,
-) -> Result<Option<Overrides>, GuidanceError> {
-    o.map(Overrides::try_from).transpose()
+) -> Result<Option<Overrides>, ServeError> {
+    o.map(Overrides::try_from).transpose().map_err(|e| ServeError::from_field(e, "overrides"))
 }
 
 impl TryFrom<&pb::GuidanceOverrides> for Overrides {
