@@ -235,17 +235,31 @@ pub(crate) fn pixel_blocks(
     dst: &mut [u8],
     src: &[u8],
     dxs: &[f32],
-    mut block: impl FnMut(&mut [u8], &[u8], &[f32]),
+    block: impl FnMut(&mut [u8], &[u8], &[f32]),
 ) {
+    pixel_runs::<PIXELS_PER_BLOCK>(dst, src, dxs, block);
+}
+
+/// As [`pixel_blocks`], `run` getting up to `RUN` pixels (a multiple of [`PIXELS_PER_BLOCK`])
+/// at a time, always whole blocks: the last, partial block alone through zero-padded copies.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+#[inline(always)]
+pub(crate) fn pixel_runs<const RUN: usize>(
+    dst: &mut [u8],
+    src: &[u8],
+    dxs: &[f32],
+    mut run: impl FnMut(&mut [u8], &[u8], &[f32]),
+) {
+    const { assert!(RUN > 0 && RUN.is_multiple_of(PIXELS_PER_BLOCK)) };
     let n = dxs.len().min(src.len() / 3).min(dst.len() / 3);
     let whole = n / PIXELS_PER_BLOCK * PIXELS_PER_BLOCK;
     let (src, dst, dxs) = (&src[..3 * n], &mut dst[..3 * n], &dxs[..n]);
     for ((d, s), dx) in dst[..3 * whole]
-        .chunks_exact_mut(3 * PIXELS_PER_BLOCK)
-        .zip(src[..3 * whole].chunks_exact(3 * PIXELS_PER_BLOCK))
-        .zip(dxs[..whole].chunks_exact(PIXELS_PER_BLOCK))
+        .chunks_mut(3 * RUN)
+        .zip(src[..3 * whole].chunks(3 * RUN))
+        .zip(dxs[..whole].chunks(RUN))
     {
-        block(d, s, dx);
+        run(d, s, dx);
     }
     let rest = n - whole;
     if rest > 0 {
@@ -253,7 +267,7 @@ pub(crate) fn pixel_blocks(
         let mut dx = [0f32; PIXELS_PER_BLOCK];
         s[..3 * rest].copy_from_slice(&src[3 * whole..]);
         dx[..rest].copy_from_slice(&dxs[whole..]);
-        block(&mut d, &s, &dx);
+        run(&mut d, &s, &dx);
         dst[3 * whole..].copy_from_slice(&d[..3 * rest]);
     }
 }
@@ -315,7 +329,7 @@ explicit_simd! {
         bg: &[[i16; 32]; 3],
     ) -> () {
         avx512: crate::simd512::cone_blend(dst, src, dxs, dy, p, bg),
-        avx2: crate::simd256::cone_blend(dst, src, dxs, dy, p, bg),
+        avx2: crate::simd256::cone_blend(dst, src, dxs, dy, p, bg, &mut [0; _]),
         baseline: cone_blend_portable(dst, src, dxs, dy, p, bg),
     }
 }
@@ -390,9 +404,12 @@ explicit_simd! {
         avx512: frame.rows(src, dst, |d, s, dxs, dy| {
             crate::simd512::cone_blend(d, s, dxs, dy, frame.weights, frame.bg96)
         }),
-        avx2: frame.rows(src, dst, |d, s, dxs, dy| {
-            crate::simd256::cone_blend(d, s, dxs, dy, frame.weights, frame.bg96)
-        }),
+        avx2: {
+            let mut scratch: crate::simd256::ConeScratch = [0; _];
+            frame.rows(src, dst, |d, s, dxs, dy| {
+                crate::simd256::cone_blend(d, s, dxs, dy, frame.weights, frame.bg96, &mut scratch)
+            })
+        },
         baseline: frame.rows(src, dst, |d, s, dxs, dy| {
             cone_blend_portable(d, s, dxs, dy, frame.weights, frame.bg96)
         }),
@@ -635,26 +652,22 @@ per_path! {
     /// The action path's column spans (`ConeSpans::rows`): for row `r` and `dy = r − v0`, each plane `k · dx + c · dy ≥ t` bounds
     /// `dx` from below (`k > 0`) or above (`k < 0`), or keeps / empties the whole row (`k = 0`).
     fn span_rows(out: &mut [(u32, u32)], planes: &[(f64, f64, f64); 2], base: (f64, f64), w: f64) {
-        // Per plane, the bound on dx as `p + q · dy` and its side `s` (+1 lower, −1 upper), or for
-        // k = 0 (`s = 0`) the row test `q · dy ≥ p`: no division in the loop.
-        let bounds =
-            planes.map(|(k, c, t)| if k != 0.0 { (t / k, -c / k, k.signum()) } else { (t, c, 0.0) });
+        // Per plane, the bound on dx as `p + q · dy`, below (`k > 0`) or above (`k < 0`), or for
+        // k = 0 the row test `q · dy ≥ p`; a plane of another kind takes the neutral ±∞ there
+        // (`∓∞ + 0 · dy`), so the loop has neither division nor branch and vectorises.
+        let neutral = |v: f64| (v, 0.0);
+        let lower = planes.map(|(k, c, t)| if k > 0.0 { (t / k, -c / k) } else { neutral(f64::NEG_INFINITY) });
+        let upper = planes.map(|(k, c, t)| if k < 0.0 { (t / k, -c / k) } else { neutral(f64::INFINITY) });
+        let test = planes.map(|(k, c, t)| if k == 0.0 { (t, c) } else { neutral(f64::NEG_INFINITY) });
         for (r, span) in out.iter_mut().enumerate() {
             let dy = r as f64 - base.1;
-            let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
-            for &(p, q, s) in &bounds {
-                if s > 0.0 {
-                    lo = lo.max(p + q * dy);
-                } else if s < 0.0 {
-                    hi = hi.min(p + q * dy);
-                } else if q * dy < p {
-                    (lo, hi) = (f64::INFINITY, f64::NEG_INFINITY);
-                }
-            }
+            let lo = (lower[0].0 + lower[0].1 * dy).max(lower[1].0 + lower[1].1 * dy);
+            let hi = (upper[0].0 + upper[0].1 * dy).min(upper[1].0 + upper[1].1 * dy);
+            let keep = test[0].1 * dy >= test[0].0 && test[1].1 * dy >= test[1].0;
             // Columns c with lo ≤ c − u0 ≤ hi; NaN-free since the planes are finite.
             let a = (lo + base.0).ceil().clamp(0.0, w);
             let b = ((hi + base.0).floor() + 1.0).clamp(0.0, w);
-            *span = (a as u32, b.max(a) as u32);
+            *span = if keep { (a as u32, b.max(a) as u32) } else { (w as u32, w as u32) };
         }
     }
 }
@@ -691,7 +704,7 @@ mod tests {
     }
 
     /// Every cone kernel this CPU runs and the portable one agree within one level, over odd
-    /// lengths (partial blocks), wide and narrow cones.
+    /// lengths (partial blocks, several AVX2 runs), wide and narrow cones.
     #[test]
     fn cone_kernels_agree() {
         let mut s = 5u64;
@@ -700,7 +713,7 @@ mod tests {
             (s >> 11) as f64 / (1u64 << 53) as f64
         };
         for case in 0..60 {
-            let n = 1 + (next() * 150.0) as usize;
+            let n = 1 + (next() * if case % 4 == 0 { 700.0 } else { 150.0 }) as usize;
             let angle = next() * std::f64::consts::TAU;
             let half_cos = [0.95, 0.7, 0.26, 0.0, -0.5, -1.0][case % 6];
             let p = ConeWeights::new(angle.cos() as f32, angle.sin() as f32, half_cos);

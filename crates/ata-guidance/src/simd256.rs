@@ -44,14 +44,11 @@ fn store_epi16(d: &mut [i16], v: __m256i) {
     bytemuck::cast_slice_mut::<i16, u8>(&mut d[..16]).copy_from_slice(bytemuck::bytes_of(&v));
 }
 
-/// `vpshufb` tables of the cone kernel: for each 32-channel group `g` of a 32-pixel block and
-/// each half (`vpunpcklbw`: channels `32g + 16L + e`, `vpunpckhbw`: `32g + 16L + 8 + e` in lane
-/// `L`, element `e`), the bytes of pixel `c / 3` within the source register's lane. The sources
-/// (lane bases in pixels) are lane 0 of the first 16 weights broadcast (0, 0), those weights
-/// (0, 8), their lane 1 with lane 0 of the next 16 (8, 16) twice, the next 16 (16, 24) and their
-/// lane 1 broadcast (24, 24).
-const CONE_SPREAD: [[i8; 32]; 6] = {
-    let bases = [[0, 0], [0, 8], [8, 16], [8, 16], [16, 24], [24, 24]];
+/// `vpshufb` tables spreading per-pixel 16-bit weights over the channels of 32 pixels: for
+/// each 32-channel group `g` and each half (`vpunpcklbw`: channels `32g + 16L + e`,
+/// `vpunpckhbw`: `32g + 16L + 8 + e` in lane `L`, element `e`), the bytes of pixel `c / 3`
+/// within the source register's lane, whose first pixel is `bases[2g + half][L]`.
+const fn spread_tables(bases: [[i32; 2]; 6]) -> [[i8; 32]; 6] {
     let mut t = [[0i8; 32]; 6];
     let mut k = 0;
     while k < 6 {
@@ -60,8 +57,9 @@ const CONE_SPREAD: [[i8; 32]; 6] = {
         while lane < 2 {
             let mut e = 0;
             while e < 8 {
-                let channel = 32 * g + 16 * lane + 8 * part + e;
+                let channel = (32 * g + 16 * lane + 8 * part + e) as i32;
                 let at = channel / 3 - bases[k][lane];
+                assert!(at >= 0 && at < 8);
                 t[k][16 * lane + 2 * e] = (2 * at) as i8;
                 t[k][16 * lane + 2 * e + 1] = (2 * at + 1) as i8;
                 e += 1;
@@ -71,48 +69,81 @@ const CONE_SPREAD: [[i8; 32]; 6] = {
         k += 1;
     }
     t
-};
+}
+
+/// [`spread_tables`] for the registers of [`cone_sources`]: lane 0 of the first 16 weights
+/// broadcast, those weights, their lane 1 with lane 0 of the next 16 twice, the next 16 and
+/// their lane 1 broadcast.
+const CONE_SPREAD: [[i8; 32]; 6] =
+    spread_tables([[0, 0], [0, 8], [8, 16], [8, 16], [16, 24], [24, 24]]);
+
+/// [`spread_tables`] for 16 weights loaded from pixels −3, 0, 8, 8, 16 and 19 of the block: every
+/// source one unaligned load, no cross-lane shuffle (the loads at −3 and 19 reach 3 pixels past
+/// the block, whose weights the tables never read).
+const LOADED_SPREAD: [[i8; 32]; 6] =
+    spread_tables([[-3, 5], [0, 8], [8, 16], [8, 16], [16, 24], [19, 27]]);
+
+/// The first source pixel of each [`LOADED_SPREAD`] table.
+const LOADED_AT: [isize; 6] = [-3, 0, 8, 8, 16, 19];
 
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-fn cone_tables() -> [__m256i; 6] {
-    CONE_SPREAD.map(|t| bytemuck::pod_read_unaligned(bytemuck::cast_slice(&t)))
+fn tables(t: &[[i8; 32]; 6]) -> [__m256i; 6] {
+    t.map(|t| bytemuck::pod_read_unaligned(bytemuck::cast_slice(&t)))
 }
 
 /// Broadcast constants of the cone kernel.
 struct ConeConsts {
-    /// `du · scale`.
-    du: __m256,
+    /// `du · scale / 2`.
+    du_half: __m256,
     offset: __m256,
     half: __m256,
     three_halves: __m256,
+    three: __m256,
 }
 
-/// Cone weights of 8 pixels in i32 lanes: `round(ψ · scale + offset)`. `rsqrt`'s 12-bit
-/// estimate takes one Newton step (relative error ≈ 3e-7), narrow cones a second one. The
-/// weight is at most `32768` plus rounding (the pack saturates it to 32767); a conversion that
-/// overflows gives `i32::MIN`, only for very negative weights, which like all negative ones the
-/// caller clamps to 0 after the pack. NaN (the base pixel) also converts to `i32::MIN`; the
-/// caller patches that pixel.
+/// Cone weights of 8 pixels in i32 lanes: `round(ψ · scale + offset)`; `dy_dv_half` is
+/// `dy · dv · scale / 2`. `rsqrt`'s 12-bit estimate takes one Newton step (relative
+/// error ≈ 3e-7), narrow cones a second one. The weight is at most `32768` plus rounding (the
+/// pack saturates it to 32767); a conversion that overflows gives `i32::MIN`, only for very
+/// negative weights, which like all negative ones the caller clamps to 0 after the pack. NaN
+/// (the base pixel) also converts to `i32::MIN`; the caller patches that pixel.
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-fn cone_q15<const NARROW: bool>(dx: __m256, dy2: __m256, dy_dv: __m256, c: &ConeConsts) -> __m256i {
+fn cone_q15<const NARROW: bool>(
+    dx: __m256,
+    dy2: __m256,
+    dy_dv_half: __m256,
+    c: &ConeConsts,
+) -> __m256i {
     let n2 = _mm256_fmadd_ps(dx, dx, dy2);
-    let dot = _mm256_fmadd_ps(dx, c.du, dy_dv);
+    let dot_half = _mm256_fmadd_ps(dx, c.du_half, dy_dv_half);
     let mut r = _mm256_rsqrt_ps(n2);
     if NARROW {
         let t = _mm256_mul_ps(_mm256_mul_ps(n2, r), r);
         r = _mm256_mul_ps(r, _mm256_fnmadd_ps(t, c.half, c.three_halves));
     }
-    // The (last) Newton step folded into the weight: dot · r · (1.5 − 0.5 · n2 · r²).
-    let h = _mm256_fnmadd_ps(_mm256_mul_ps(n2, _mm256_mul_ps(r, r)), c.half, c.three_halves);
-    _mm256_cvtps_epi32(_mm256_fmadd_ps(_mm256_mul_ps(dot, r), h, c.offset))
+    // The (last) Newton step folded into the weight: dot · r · (1.5 − 0.5 · n2 · r²) =
+    // dot_half · r · (3 − n2 · r · r).
+    let h = _mm256_fnmadd_ps(_mm256_mul_ps(n2, r), r, c.three);
+    _mm256_cvtps_epi32(_mm256_fmadd_ps(_mm256_mul_ps(dot_half, r), h, c.offset))
 }
+
+/// Pixels per run of [`cone_blend`]: the Q15 weights of one run fill its scratch (512 bytes, in
+/// L1) before the run is blended.
+pub(crate) const CONE_RUN: usize = 256;
+
+/// [`cone_blend`]'s scratch: the weights of a run from [`SCRATCH_PAD`] on, with room for
+/// [`LOADED_AT`]'s reach on both sides.
+pub(crate) type ConeScratch = [i16; CONE_RUN + 2 * SCRATCH_PAD];
+const SCRATCH_PAD: usize = 8;
 
 /// Fused cone + blend over whole pixels, as `simd512::cone_blend`: `dst = blend(src, cone
 /// weight of dxs[i], bg)` with `dxs[i]` the column minus the base column and `dy` the row minus
 /// the base row; `bg` is the background over 96 channels starting at a red channel. Slices are
-/// trimmed to `min(dxs, src / 3, dst / 3)` pixels.
+/// trimmed to `min(dxs, src / 3, dst / 3)` pixels. Two passes per run of [`CONE_RUN`] pixels:
+/// the weights into `scratch` in pixel order, then the blend, whose `vpshufb` sources are loads
+/// from `scratch` (no cross-lane shuffle, and the two passes' dependency chains overlap).
 #[target_feature(enable = "avx2,fma")]
 pub(crate) fn cone_blend(
     dst: &mut [u8],
@@ -121,11 +152,12 @@ pub(crate) fn cone_blend(
     dy: f32,
     p: &ConeWeights,
     bg: &[[i16; 32]; 3],
+    scratch: &mut ConeScratch,
 ) {
     if p.narrow {
-        cone_blend_impl::<true>(dst, src, dxs, dy, p, bg);
+        cone_blend_impl::<true>(dst, src, dxs, dy, p, bg, scratch);
     } else {
-        cone_blend_impl::<false>(dst, src, dxs, dy, p, bg);
+        cone_blend_impl::<false>(dst, src, dxs, dy, p, bg, scratch);
     }
 }
 
@@ -138,43 +170,52 @@ fn cone_blend_impl<const NARROW: bool>(
     dy: f32,
     p: &ConeWeights,
     bg: &[[i16; 32]; 3],
+    scratch: &mut ConeScratch,
 ) {
     let c = ConeConsts {
-        du: _mm256_set1_ps(p.du * p.scale),
+        du_half: _mm256_set1_ps(0.5 * p.du * p.scale),
         offset: _mm256_set1_ps(p.offset),
         half: _mm256_set1_ps(0.5),
         three_halves: _mm256_set1_ps(1.5),
+        three: _mm256_set1_ps(3.0),
     };
-    let (dy2, dy_dv) = (_mm256_set1_ps(dy * dy), _mm256_set1_ps(dy * (p.dv * p.scale)));
+    let dy2 = _mm256_set1_ps(dy * dy);
+    let dy_dv_half = _mm256_set1_ps(0.5 * dy * (p.dv * p.scale));
     let zero = _mm256_setzero_si256();
-    let tables = cone_tables();
+    let tables = tables(&LOADED_SPREAD);
     // The background in the unpack order of each 32-channel group (bytes widened the same way).
     let bg_bytes: [u8; 96] = std::array::from_fn(|i| bg[i / 32][i % 32] as u8);
     let bgv: [[__m256i; 2]; 3] = std::array::from_fn(|g| {
         let x: __m256i = bytemuck::pod_read_unaligned(&bg_bytes[32 * g..32 * g + 32]);
         [_mm256_unpacklo_epi8(x, zero), _mm256_unpackhi_epi8(x, zero)]
     });
-    let block = |d: &mut [u8], s: &[u8], dx: &[f32]| {
-        let w: [__m256i; 4] =
-            std::array::from_fn(|q| cone_q15::<NARROW>(load_ps(&dx[8 * q..]), dy2, dy_dv, &c));
-        // Saturating pack (> 32767 becomes 32767), back in pixel order, negatives to 0.
-        let order = |a: __m256i, b: __m256i| {
-            _mm256_max_epi16(_mm256_permute4x64_epi64::<0xD8>(_mm256_packs_epi32(a, b)), zero)
-        };
-        let sources = cone_sources(order(w[0], w[1]), order(w[2], w[3]));
-        for g in 0..3 {
-            let px: __m256i = bytemuck::pod_read_unaligned(&s[32 * g..32 * g + 32]);
-            let halves = [_mm256_unpacklo_epi8(px, zero), _mm256_unpackhi_epi8(px, zero)];
-            let y: [__m256i; 2] = std::array::from_fn(|part| {
-                let wk = _mm256_shuffle_epi8(sources[g][part], tables[2 * g + part]);
-                let b = bgv[g][part];
-                _mm256_add_epi16(_mm256_mulhrs_epi16(_mm256_sub_epi16(halves[part], b), wk), b)
-            });
-            let out = _mm256_packus_epi16(y[0], y[1]);
-            d[32 * g..32 * g + 32].copy_from_slice(bytemuck::bytes_of(&out));
+    let run = |d: &mut [u8], s: &[u8], dx: &[f32]| {
+        let weights = &mut scratch[SCRATCH_PAD..SCRATCH_PAD + dx.len()];
+        for (w, x) in weights.chunks_exact_mut(16).zip(dx.chunks_exact(16)) {
+            let [lo, hi] =
+                [0, 8].map(|h| cone_q15::<NARROW>(load_ps(&x[h..]), dy2, dy_dv_half, &c));
+            // Saturating pack (> 32767 becomes 32767), back in pixel order, negatives to 0.
+            let packed = _mm256_permute4x64_epi64::<0xD8>(_mm256_packs_epi32(lo, hi));
+            store_epi16(w, _mm256_max_epi16(packed, zero));
+        }
+        for (k, (d, s)) in d.chunks_exact_mut(96).zip(s.chunks_exact(96)).enumerate() {
+            let at = SCRATCH_PAD + 32 * k;
+            let sources: [__m256i; 6] =
+                LOADED_AT.map(|o| load_epi16(&scratch[at.wrapping_add_signed(o)..]));
+            for g in 0..3 {
+                let px: __m256i = bytemuck::pod_read_unaligned(&s[32 * g..32 * g + 32]);
+                let halves = [_mm256_unpacklo_epi8(px, zero), _mm256_unpackhi_epi8(px, zero)];
+                let y: [__m256i; 2] = std::array::from_fn(|part| {
+                    let wk = _mm256_shuffle_epi8(sources[2 * g + part], tables[2 * g + part]);
+                    let b = bgv[g][part];
+                    _mm256_add_epi16(_mm256_mulhrs_epi16(_mm256_sub_epi16(halves[part], b), wk), b)
+                });
+                let out = _mm256_packus_epi16(y[0], y[1]);
+                d[32 * g..32 * g + 32].copy_from_slice(bytemuck::bytes_of(&out));
+            }
         }
     };
-    crate::kernels::pixel_blocks(dst, src, dxs, block);
+    crate::kernels::pixel_runs::<CONE_RUN>(dst, src, dxs, run);
 }
 
 /// `vpackuswb` of a register with itself leaves its bytes in lanes 0 and 1 (64-bit elements 0
@@ -292,7 +333,7 @@ pub(crate) fn lerp_blend_unpacked(
 /// returns how many slots were done.
 #[target_feature(enable = "avx2,fma")]
 pub(crate) fn spread_unpacked(out: &mut [i16], px: &[i16]) -> usize {
-    let tables = cone_tables();
+    let tables = tables(&CONE_SPREAD);
     let blocks = (out.len() / 96).min(px.len() / 32);
     for (o, p) in out.chunks_exact_mut(96).zip(px.chunks_exact(32)).take(blocks) {
         let (w0, w1) = (load_epi16(&p[..16]), load_epi16(&p[16..]));

@@ -222,7 +222,8 @@ fn fused_cone_is_the_rounded_exact_blend() {
     let mut filled_somewhere = false;
     let mut worst = 0f64;
     for case in 0..400 {
-        let w = 1 + (rng.next() * 90.0) as u32;
+        // Every tenth frame wider than the AVX2 kernel's 256-pixel run, so rows take several.
+        let w = 1 + (rng.next() * if case % 10 == 3 { 700.0 } else { 90.0 }) as u32;
         let h = 1 + (rng.next() * 40.0) as u32;
         let alpha = alphas[case % alphas.len()];
         // Mostly inside, sometimes well outside the frame; integer bases hit the base pixel.
