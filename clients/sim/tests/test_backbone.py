@@ -78,3 +78,17 @@ def test_pretrain_finetune_export_run(tmp_path: Path, frames: GroundingSet) -> N
     assert shapes["attention"] == [1, 2, 4, 81] and shapes["actions"] == [1, 4, 4]
     meta = sess.get_modelmeta().custom_metadata_map
     assert meta["ata.num_layers"] == "2" and meta["ata.camera.front.token_offset"] == "0"
+
+
+@pytest.mark.parametrize("name", ["vla_bb", "vla_bb_s3"])
+def test_shipped_backbone_model_matches_its_weights(name: str) -> None:
+    from ata_sim.export import parity
+
+    models = Path(__file__).resolve().parents[1] / "models"
+    weights, onnx_file = models / f"{name}.safetensors", models / f"{name}.onnx"
+    if not weights.is_file() or not onnx_file.is_file():
+        pytest.skip(f"no shipped {name} in clients/sim/models")
+    model, info = load_policy(weights)
+    assert isinstance(model, BackboneVla)
+    assert parity(model, onnx_file, cases=2, seed=3) <= TOLERANCE  # type: ignore[arg-type]
+    assert "command" in info and "seed" in info and info["trained_steps"] >= 1
