@@ -92,3 +92,39 @@ def test_shipped_backbone_model_matches_its_weights(name: str) -> None:
     assert isinstance(model, BackboneVla)
     assert parity(model, onnx_file, cases=2, seed=3) <= TOLERANCE  # type: ignore[arg-type]
     assert "command" in info and "seed" in info and info["trained_steps"] >= 1
+
+
+def test_pointer_probe_adds_one_attention_row(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from ata_sim.backbone import BackboneConfig
+    from ata_sim.export import main as export_main
+
+    torch.manual_seed(0)
+    model = BackboneVla(BackboneConfig(layers=2, d_model=32, expert_d=32, expert_layers=1)).eval()
+    x = torch.randn(1, 3, 64, 64)
+    ids = torch.from_numpy(np.frombuffer(b"pick up the red cube".ljust(64, b"\0"), dtype=np.uint8).astype(np.int64))
+    ids = ids[: model.cfg.instruction_tokens][None]
+    st = torch.zeros(1, model.cfg.state_dim)
+    with torch.no_grad():
+        act0, rows0 = model(x, ids, st)
+        model.cfg = replace(model.cfg, pointer_probe=True)
+        act1, rows1 = model(x, ids, st)
+    assert model.cfg.probe_layers == 3 and rows1.shape == (1, 3, model.cfg.heads, model.cfg.seq_len)
+    torch.testing.assert_close(act0, act1)  # the actions do not change
+    torch.testing.assert_close(rows0, rows1[:, :2])
+    ptr = rows1[0, 2]
+    torch.testing.assert_close(ptr[:, :64].sum(-1), torch.ones(model.cfg.heads))
+    assert float(ptr[:, 64:].abs().max()) == 0.0 and torch.equal(ptr[0], ptr[-1])
+    # the export CLI writes the extra row and its metadata, and the weights with the flag
+    from ata_sim.policy import save_policy
+
+    model.cfg = replace(model.cfg, pointer_probe=False)
+    save_policy(model, tmp_path / "w.safetensors", {"command": "test", "seed": 0})
+    export_main(["--weights", str(tmp_path / "w.safetensors"), "--out", str(tmp_path / "p.onnx"),
+                 "--pointer-probe", "--weights-out", str(tmp_path / "p.safetensors")])
+    sess = ort.InferenceSession(str(tmp_path / "p.onnx"), providers=["CPUExecutionProvider"])
+    assert sess.get_outputs()[1].shape == [1, 3, 4, 81]
+    assert sess.get_modelmeta().custom_metadata_map["ata.num_layers"] == "3"
+    again, info = load_policy(tmp_path / "p.safetensors")
+    assert again.cfg.pointer_probe and "ata_sim.export" in info["command"]  # type: ignore[attr-defined]

@@ -84,8 +84,9 @@ def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict
     """Attention-peak-on-target share and mass near the target over ``seeds`` of ``suite``."""
     model, _ = load_policy(weights)
     cfg = model.cfg
-    if not 0 <= layer < cfg.layers:
-        raise ValueError(f"--layer: must be in 0..{cfg.layers - 1}, got {layer}")
+    rows_n = int(getattr(cfg, "probe_layers", cfg.layers))  # a BackboneVla may add the pointer row
+    if not 0 <= layer < rows_n:
+        raise ValueError(f"--layer: must be in 0..{rows_n - 1}, got {layer}")
     g, patch = cfg.grid, cfg.image_size / cfg.grid
     centres = (np.arange(g) + 0.5) * patch - 0.5
     on_target, near_mass, n = 0, 0.0, 0
@@ -118,12 +119,12 @@ def check_layers(weights: Path, suite: str, seeds: list[int]) -> list[float]:
     cfg = model.cfg
     g, patch = cfg.grid, cfg.image_size / cfg.grid
     centres = (np.arange(g) + 0.5) * patch - 0.5
-    hits = np.zeros(cfg.layers)
+    hits = np.zeros(int(getattr(cfg, "probe_layers", cfg.layers)))
     n = 0
     for _, inputs, names, uv, target in _first_frames(cfg, suite, seeds):
         with torch.no_grad():
             _, rows = model.forward_raw(*inputs)
-        for layer in range(cfg.layers):
+        for layer in range(hits.size):
             att = rows[0, layer].mean(dim=0)[: g * g].numpy().reshape(g, g)
             hits[layer] += _target_peak_rank(att, centres, uv, names, target, k=1) == "1"
         n += 1

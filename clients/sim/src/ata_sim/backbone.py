@@ -51,6 +51,15 @@ class BackboneConfig(PolicyConfig):
     #: answer classes of the pretraining head (see ata_sim.grounding.ANSWERS)
     answers: int = 78
     arch: str = "backbone"
+    #: append the pretraining pointer head's distribution over the 64 image tokens (softmax of
+    #: the "where" logits for the instruction, every head alike) as one more ``attention`` row
+    #: after the ``layers`` rows: a probe ``ata serve --layer <layers>`` can pick
+    pointer_probe: bool = False
+
+    @property
+    def probe_layers(self) -> int:
+        """Rows of the ``attention`` output: the backbone layers, plus the pointer row if on."""
+        return self.layers + int(self.pointer_probe)
 
     @property
     def seq_len(self) -> int:
@@ -204,10 +213,21 @@ class BackboneVla(nn.Module):
         raw, aux = self.act(hidden, bias, state)
         return raw, rows, aux
 
+    def pointer_row(self, hidden: list[torch.Tensor]) -> torch.Tensor:
+        """The pointer head's softmax over the image tokens as an attention row ``[B, 1, heads, seq]``
+        (zero on the text and query tokens)."""
+        cfg = self.cfg
+        p = torch.softmax(self.answer_logits(hidden)[:, : cfg.image_tokens], dim=-1)
+        row = torch.cat([p, p.new_zeros(p.shape[0], cfg.seq_len - cfg.image_tokens)], dim=-1)
+        return row[:, None, None, :].expand(-1, 1, cfg.heads, -1)
+
     def forward_raw(
         self, image: torch.Tensor, instruction: torch.Tensor, state: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        raw, rows, _ = self.forward_train(image, instruction, state)
+        hidden, rows, bias = self.backbone(image, instruction)
+        raw, _ = self.act(hidden, bias, state)
+        if self.cfg.pointer_probe:
+            rows = torch.cat([rows, self.pointer_row(hidden)], dim=1)
         return raw, rows
 
     def forward(

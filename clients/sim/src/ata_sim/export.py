@@ -17,12 +17,13 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .policy import PolicyConfig, VlaPolicy, load_policy, tokenize
+from .policy import PolicyConfig, VlaPolicy, load_policy, save_policy, tokenize
 
 __all__ = ["OPSET", "TOLERANCE", "export_onnx", "main", "metadata", "parity"]
 
@@ -53,9 +54,14 @@ def metadata(cfg: PolicyConfig, name: str, version: str) -> dict[str, str]:
         "ata.state_layout": cfg.state_layout,
         "ata.action_horizon": str(cfg.horizon),
         "ata.action_dim": str(cfg.action_dim),
-        "ata.num_layers": str(cfg.layers),
-        "ata.attention_layers": ",".join(str(i) for i in range(cfg.layers)),
+        "ata.num_layers": str(probe_layers(cfg)),
+        "ata.attention_layers": ",".join(str(i) for i in range(probe_layers(cfg))),
     }
+
+
+def probe_layers(cfg: PolicyConfig) -> int:
+    """Rows of the model's ``attention`` output (``cfg.layers`` unless the config adds probes)."""
+    return int(getattr(cfg, "probe_layers", cfg.layers))
 
 
 def _example_inputs(cfg: PolicyConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -141,9 +147,21 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, required=True, help="output .onnx")
     ap.add_argument("--name", default="ata-sim-vla")
     ap.add_argument("--version", default="1")
+    ap.add_argument("--pointer-probe", action="store_true",
+                    help="BackboneVla: append the pointer head's map as one more attention row")
+    ap.add_argument("--weights-out", type=Path, default=None,
+                    help="with --pointer-probe: also write the weights with that config here")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    model, _ = load_policy(args.weights)
+    model, info = load_policy(args.weights)
+    if args.pointer_probe:
+        if not hasattr(model.cfg, "pointer_probe"):
+            ap.error("--pointer-probe: only a BackboneVla (ata_sim.backbone) has a pointer head")
+        model.cfg = replace(model.cfg, pointer_probe=True)  # type: ignore[call-arg]
+        if args.weights_out is not None:
+            cmd = " ".join(argv if argv is not None else sys.argv[1:])
+            save_policy(model, args.weights_out, {**info, "command": f"{info.get('command', '?')} && "
+                                                  f"python -m ata_sim.export {cmd}"})
     diff = export_onnx(model, args.out, name=args.name, version=args.version)
     size = args.out.stat().st_size
     print(f"wrote {args.out} ({size} bytes); onnxruntime vs torch max |diff| = {diff:.3e}", file=sys.stderr)
