@@ -77,14 +77,21 @@ const fn spread_tables(bases: [[i32; 2]; 6]) -> [[i8; 32]; 6] {
 const CONE_SPREAD: [[i8; 32]; 6] =
     spread_tables([[0, 0], [0, 8], [8, 16], [8, 16], [16, 24], [24, 24]]);
 
-/// [`spread_tables`] for 16 weights loaded from pixels −3, 0, 8, 8, 16 and 19 of the block: every
+/// The first pixel, within the block, of the 16 weights each [`LOADED_SPREAD`] table reads: every
 /// source one unaligned load, no cross-lane shuffle (the loads at −3 and 19 reach 3 pixels past
 /// the block, whose weights the tables never read).
-const LOADED_SPREAD: [[i8; 32]; 6] =
-    spread_tables([[-3, 5], [0, 8], [8, 16], [8, 16], [16, 24], [19, 27]]);
-
-/// The first source pixel of each [`LOADED_SPREAD`] table.
 const LOADED_AT: [isize; 6] = [-3, 0, 8, 8, 16, 19];
+
+/// [`spread_tables`] for the loads at [`LOADED_AT`] (lane 1 of each starts 8 pixels later).
+const LOADED_SPREAD: [[i8; 32]; 6] = {
+    let mut bases = [[0i32; 2]; 6];
+    let mut k = 0;
+    while k < 6 {
+        bases[k] = [LOADED_AT[k] as i32, LOADED_AT[k] as i32 + 8];
+        k += 1;
+    }
+    spread_tables(bases)
+};
 
 #[inline]
 #[target_feature(enable = "avx2,fma")]
