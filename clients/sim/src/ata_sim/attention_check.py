@@ -84,9 +84,8 @@ def check_suite(weights: Path, suite: str, seeds: list[int], layer: int) -> dict
     """Attention-peak-on-target share and mass near the target over ``seeds`` of ``suite``."""
     model, _ = load_policy(weights)
     cfg = model.cfg
-    rows_n = int(getattr(cfg, "probe_layers", cfg.layers))  # a BackboneVla may add the pointer row
-    if not 0 <= layer < rows_n:
-        raise ValueError(f"--layer: must be in 0..{rows_n - 1}, got {layer}")
+    if not 0 <= layer < cfg.probe_layers:
+        raise ValueError(f"--layer: must be in 0..{cfg.probe_layers - 1}, got {layer}")
     g, patch = cfg.grid, cfg.image_size / cfg.grid
     centres = (np.arange(g) + 0.5) * patch - 0.5
     on_target, near_mass, n = 0, 0.0, 0
@@ -119,7 +118,7 @@ def check_layers(weights: Path, suite: str, seeds: list[int]) -> list[float]:
     cfg = model.cfg
     g, patch = cfg.grid, cfg.image_size / cfg.grid
     centres = (np.arange(g) + 0.5) * patch - 0.5
-    hits = np.zeros(int(getattr(cfg, "probe_layers", cfg.layers)))
+    hits = np.zeros(cfg.probe_layers)
     n = 0
     for _, inputs, names, uv, target in _first_frames(cfg, suite, seeds):
         with torch.no_grad():

@@ -78,6 +78,11 @@ class PolicyConfig:
                 raise ValueError(f"PolicyConfig.{name}: {why} (got {getattr(self, name)!r})")
 
     @property
+    def probe_layers(self) -> int:
+        """Rows of the model's ``attention`` output, the probe layers ``0..probe_layers``."""
+        return self.layers
+
+    @property
     def image_tokens(self) -> int:
         """Patch tokens of the camera (``grid * grid``), at sequence positions ``0..image_tokens``."""
         return self.grid * self.grid

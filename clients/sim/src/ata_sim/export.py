@@ -54,14 +54,9 @@ def metadata(cfg: PolicyConfig, name: str, version: str) -> dict[str, str]:
         "ata.state_layout": cfg.state_layout,
         "ata.action_horizon": str(cfg.horizon),
         "ata.action_dim": str(cfg.action_dim),
-        "ata.num_layers": str(probe_layers(cfg)),
-        "ata.attention_layers": ",".join(str(i) for i in range(probe_layers(cfg))),
+        "ata.num_layers": str(cfg.probe_layers),
+        "ata.attention_layers": ",".join(str(i) for i in range(cfg.probe_layers)),
     }
-
-
-def probe_layers(cfg: PolicyConfig) -> int:
-    """Rows of the model's ``attention`` output (``cfg.layers`` unless the config adds probes)."""
-    return int(getattr(cfg, "probe_layers", cfg.layers))
 
 
 def _example_inputs(cfg: PolicyConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

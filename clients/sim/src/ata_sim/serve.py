@@ -39,7 +39,7 @@ class TorchSimPolicy:
         cfg = self.cfg
         cam = CameraSpec(cfg.camera, TokenLayout(cfg.grid, cfg.grid, 0), cfg.image_size, cfg.image_size, True)
         return BackendInfo(
-            name=self.name, num_layers=int(getattr(cfg, "probe_layers", cfg.layers)), cameras=(cam,),
+            name=self.name, num_layers=cfg.probe_layers, cameras=(cam,),
             action_dim=cfg.action_dim,
             action_horizon=cfg.horizon, supports_attention=True, supports_per_head=True, version="1",
         )
