@@ -26,6 +26,7 @@ from ata_sim.grounding import (  # noqa: E402
     sample_questions,
     save_grounding,
 )
+from ata_sim.pointer_tune import main as pointer_tune_main  # noqa: E402
 from ata_sim.policy import load_policy  # noqa: E402
 from ata_sim.pretrain import main as pretrain_main  # noqa: E402
 
@@ -78,6 +79,66 @@ def test_pretrain_finetune_export_run(tmp_path: Path, frames: GroundingSet) -> N
     assert shapes["attention"] == [1, 2, 4, 81] and shapes["actions"] == [1, 4, 4]
     meta = sess.get_modelmeta().custom_metadata_map
     assert meta["ata.num_layers"] == "2" and meta["ata.camera.front.token_offset"] == "0"
+
+
+def test_palette_frames_hold_look_alikes() -> None:
+    from ata_sim.grounding import COLOURS, SHAPE_NAMES, SPEC, palette_spec
+    from ata_sim.spec import load_suite
+
+    spec = palette_spec(load_suite(SPEC), np.random.default_rng(1), 2, 3)
+    assert len(spec.target.colors) == 2 and len(spec.target.shapes) == 3
+    assert all(g.colors == spec.target.colors and g.shapes == spec.target.shapes for g in spec.distractors)
+    dense = Path(__file__).resolve().parents[1] / "suites" / "training" / "pretrain_dense.toml"
+    data = render_set(3, 700000, spec=dense, log_every=0, palette=(2, 2))
+    for i in range(3):
+        present = data.shape[i] >= 0
+        assert present.sum() >= 5  # target + at least 4 distractors
+        assert len({COLOURS[c] for c in data.colour[i][present]}) <= 2
+        assert len({SHAPE_NAMES[s] for s in data.shape[i][present]}) <= 2
+
+
+def test_pointer_tune_and_cotraining_move_only_what_they_should(tmp_path: Path, frames: GroundingSet) -> None:
+    from ata_sim.backbone import BackboneConfig
+    from ata_sim.policy import save_policy
+
+    save_grounding(frames, tmp_path / "g.npz")
+    torch.manual_seed(0)
+    base = BackboneVla(BackboneConfig(layers=2, d_model=32, expert_d=32, expert_layers=1)).eval()
+    save_policy(base, tmp_path / "base.safetensors", {"command": "test", "seed": 0})
+    out = tmp_path / "pt.safetensors"
+    pointer_tune_main(["--init", str(tmp_path / "base.safetensors"), "--data", str(tmp_path / "g.npz"),
+                       "--val", str(tmp_path / "g.npz"), "--out", str(out), "--pointer-layers", "1", "--steps", "3",
+                       "--batch", "8", "--warmup", "1", "--log-every", "1"])
+    tuned, info = load_policy(out)
+    assert isinstance(tuned, BackboneVla) and info["trained_steps"] == 3 and "where" in info["val_accuracy_g"]
+    assert tuned.cfg.pointer_layers == 1 and tuned.cfg.pointer_probe and tuned.cfg.probe_layers == 3
+    before, after = base.state_dict(), tuned.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before if not k.startswith(("point_", "answer.", "norm.")))
+    assert not torch.equal(before["point_q.weight"], after["point_q.weight"])
+    x, st = torch.rand(1, 3, 64, 64), torch.zeros(1, base.cfg.state_dim)
+    ids = torch.from_numpy(np.frombuffer(b"pick up the red cube".ljust(64, b"\0"), dtype=np.uint8).astype(np.int64))
+    ids = ids[: base.cfg.instruction_tokens][None]
+    with torch.no_grad():
+        act0, rows0 = base(x, ids, st)
+        act1, rows1 = tuned(x, ids, st)
+    torch.testing.assert_close(act0, act1)  # the policy's actions are untouched
+    torch.testing.assert_close(rows0, rows1[:, :2])
+    assert export_onnx(tuned, tmp_path / "pt.onnx") <= TOLERANCE
+    # co-training: grounding batches move the backbone and the head beside the expert
+    demos = tmp_path / "demos"
+    write_demos(demos, camera=True)
+    co = tmp_path / "co.safetensors"
+    finetune_main(["--init", str(tmp_path / "base.safetensors"), "--demos", str(demos), "--out", str(co),
+                   "--steps", "3", "--batch", "8", "--warmup", "1", "--val-episodes", "1", "--log-every", "1",
+                   "--backbone-lr-scale", "0.5", "--grounding", str(tmp_path / "g.npz"), "--grounding-batch", "4"])
+    cot, cinfo = load_policy(co)
+    assert cinfo["grounding_frames"] == 8 and np.isfinite(cinfo["grounding_loss"])
+    after = cot.state_dict()
+    for key in ("blocks.0.attn.qkv.weight", "point_q.weight", "head.weight"):
+        assert not torch.equal(before[key], after[key]), key
+    with pytest.raises(SystemExit):
+        finetune_main(["--init", str(tmp_path / "base.safetensors"), "--demos", str(demos), "--out", str(co),
+                       "--steps", "1", "--grounding", str(tmp_path / "g.npz")])
 
 
 @pytest.mark.parametrize("name", ["vla_bb", "vla_bb_s3"])

@@ -55,6 +55,10 @@ class BackboneConfig(PolicyConfig):
     #: the "where" logits for the instruction, every head alike) as one more ``attention`` row
     #: after the ``layers`` rows: a probe ``ata serve --layer <layers>`` can pick
     pointer_probe: bool = False
+    #: transformer layers of the pointer head's own, between the backbone's last layer and the
+    #: pointer (0: the pointer reads the last layer directly); trained by
+    #: :mod:`ata_sim.pointer_tune` with the backbone frozen, so the actions do not change
+    pointer_layers: int = 0
 
     @property
     def probe_layers(self) -> int:
@@ -141,6 +145,7 @@ class BackboneVla(nn.Module):
         self.point_q = nn.Linear(d, d)
         self.point_k = nn.Linear(d, d)
         self.answer = nn.Linear(d, cfg.answers - cfg.image_tokens)
+        self.pointer_blocks = nn.ModuleList([Block(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.pointer_layers)])
         # action expert
         self.state = nn.Sequential(nn.Linear(cfg.state_dim, de), nn.GELU(), nn.Linear(de, de))
         self.readout = nn.Parameter(torch.randn(1, 1, de) * 0.02)
@@ -155,8 +160,8 @@ class BackboneVla(nn.Module):
         self.register_buffer("state_scale", torch.tensor(cfg.state_scale, dtype=torch.float32))
 
     def backbone_parameters(self) -> list[nn.Parameter]:
-        mods = [self.stem, self.img_norm, self.byte, self.group, *self.blocks, self.norm, self.point_q,
-                self.point_k, self.answer]
+        mods = [self.stem, self.img_norm, self.byte, self.group, *self.blocks, *self.pointer_blocks, self.norm,
+                self.point_q, self.point_k, self.answer]
         return [*(p for m in mods for p in m.parameters()), self.img_pos, self.byte_pos, self.text_pos, self.query]
 
     def expert_parameters(self) -> list[nn.Parameter]:
@@ -186,9 +191,19 @@ class BackboneVla(nn.Module):
             rows.append(row)
         return hidden, torch.stack(rows, dim=1), bias
 
-    def answer_logits(self, hidden: list[torch.Tensor]) -> torch.Tensor:
-        """Pretraining answers ``[B, answers]``: 64 pointer logits, then the other classes."""
-        h = self.norm(hidden[-1])
+    def head_parameters(self) -> list[nn.Parameter]:
+        """The answer head's own parameters (pointer layers, final norm, pointer, classifier):
+        what :mod:`ata_sim.pointer_tune` trains; the actions do not depend on them."""
+        mods = [*self.pointer_blocks, self.norm, self.point_q, self.point_k, self.answer]
+        return [p for m in mods for p in m.parameters()]
+
+    def answer_logits(self, hidden: list[torch.Tensor], bias: torch.Tensor) -> torch.Tensor:
+        """Pretraining answers ``[B, answers]``: 64 pointer logits, then the other classes
+        (``bias``: the key bias of :meth:`backbone`)."""
+        h = hidden[-1]
+        for block in self.pointer_blocks:
+            h, _ = block(h, bias)
+        h = self.norm(h)
         q, img = h[:, -1], h[:, : self.cfg.image_tokens]
         point = (self.point_k(img) @ self.point_q(q).unsqueeze(-1)).squeeze(-1) / math.sqrt(h.shape[-1])
         return torch.cat([point, self.answer(q)], dim=-1)
@@ -213,11 +228,11 @@ class BackboneVla(nn.Module):
         raw, aux = self.act(hidden, bias, state)
         return raw, rows, aux
 
-    def pointer_row(self, hidden: list[torch.Tensor]) -> torch.Tensor:
+    def pointer_row(self, hidden: list[torch.Tensor], bias: torch.Tensor) -> torch.Tensor:
         """The pointer head's softmax over the image tokens as an attention row ``[B, 1, heads, seq]``
         (zero on the text and query tokens)."""
         cfg = self.cfg
-        p = torch.softmax(self.answer_logits(hidden)[:, : cfg.image_tokens], dim=-1)
+        p = torch.softmax(self.answer_logits(hidden, bias)[:, : cfg.image_tokens], dim=-1)
         row = torch.cat([p, p.new_zeros(p.shape[0], cfg.seq_len - cfg.image_tokens)], dim=-1)
         return row[:, None, None, :].expand(-1, 1, cfg.heads, -1)
 
@@ -227,7 +242,7 @@ class BackboneVla(nn.Module):
         hidden, rows, bias = self.backbone(image, instruction)
         raw, _ = self.act(hidden, bias, state)
         if self.cfg.pointer_probe:
-            rows = torch.cat([rows, self.pointer_row(hidden)], dim=1)
+            rows = torch.cat([rows, self.pointer_row(hidden, bias)], dim=1)
         return raw, rows
 
     def forward(

@@ -27,8 +27,10 @@ import numpy as np
 import torch
 
 from .backbone import BackboneVla
+from .grounding import GroundingSet, load_grounding
 from .guided_aug import attention_masks, blend
 from .policy import load_policy, save_policy, tokenize
+from .pretrain import grounding_batch
 from .train import DemoSet, _normalise, augment, cone_guided, load_demos, normalised
 
 __all__ = ["finetune", "main"]
@@ -39,9 +41,12 @@ def finetune(model: BackboneVla, data: DemoSet, *, steps: int, batch: int = 64, 
              aux_weight: float = 1.0, guided_prob: float = 0.0, cone_prob: float = 0.0, attn_layer: int = -1,
              val_episodes: int = 10, out: Path | None = None, save_every: int = 500, log_every: int = 100,
              info: dict[str, Any] | None = None, max_seconds: float = 0.0,
-             read_layer: int | None = None) -> tuple[BackboneVla, dict[str, Any]]:
+             read_layer: int | None = None, grounding: GroundingSet | None = None,
+             grounding_weight: float = 1.0, grounding_batch_size: int = 32) -> tuple[BackboneVla, dict[str, Any]]:
     if steps < 1:
         raise ValueError(f"steps: must be >= 1, got {steps}")
+    if grounding is not None and backbone_lr_scale <= 0:
+        raise ValueError("grounding: co-training needs a trained backbone (backbone_lr_scale > 0)")
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -59,7 +64,11 @@ def finetune(model: BackboneVla, data: DemoSet, *, steps: int, batch: int = 64, 
         p.requires_grad_(not frozen)
     groups: list[dict[str, Any]] = [{"params": model.expert_parameters(), "scale": 1.0}]
     if not frozen:
-        groups.append({"params": model.backbone_parameters(), "scale": backbone_lr_scale})
+        head = {id(p) for p in model.head_parameters()} if grounding is not None else set()
+        groups.append({"params": [p for p in model.backbone_parameters() if id(p) not in head],
+                       "scale": backbone_lr_scale})
+        if head:
+            groups.append({"params": model.head_parameters(), "scale": 1.0})
     opt = torch.optim.AdamW(groups, lr=lr, weight_decay=1e-4)
     layer = attn_layer if attn_layer >= 0 else model.cfg.layers + attn_layer
     val_eps = set(rng.choice(data.episodes, size=val_episodes, replace=False).tolist()) if val_episodes else set()
@@ -114,9 +123,12 @@ def finetune(model: BackboneVla, data: DemoSet, *, steps: int, batch: int = 64, 
                                "backbone_lr_scale": backbone_lr_scale, "guided_prob": guided_prob,
                                "cone_prob": cone_prob, "attn_layer": layer, "episodes": data.episodes,
                                "read_layer": model.cfg.read_index, "frames": len(data),
-                               "val_episodes": sorted(int(e) for e in val_eps), **(info or {})}
+                               "val_episodes": sorted(int(e) for e in val_eps),
+                               "grounding_frames": len(grounding) if grounding is not None else 0,
+                               "grounding_weight": grounding_weight if grounding is not None else 0.0,
+                               **(info or {})}
     t0 = time.monotonic()
-    running, done = 0.0, 0
+    running, g_running, done = 0.0, 0.0, 0
     model.train()
     for step in range(steps):
         for g in opt.param_groups:
@@ -134,6 +146,13 @@ def finetune(model: BackboneVla, data: DemoSet, *, steps: int, batch: int = 64, 
         ok = torch.isfinite(uv).all(dim=1)
         if aux_weight > 0 and bool(ok.any()):
             loss = loss + aux_weight * torch.nn.functional.mse_loss(aux[ok], uv[ok])
+        if grounding is not None:
+            gi = rng.integers(0, len(grounding), size=grounding_batch_size)
+            xg, idg, ans, _ = grounding_batch(grounding, gi, rng, gen, model.cfg, shift, 0.3, where_share=0.8)
+            hidden_g, _, bias_g = model.backbone(xg, idg)
+            g_loss = torch.nn.functional.cross_entropy(model.answer_logits(hidden_g, bias_g), ans)
+            g_running += g_loss.item()
+            loss = loss + grounding_weight * g_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_([p for g in groups for p in g["params"]], 1.0)
@@ -145,6 +164,10 @@ def finetune(model: BackboneVla, data: DemoSet, *, steps: int, batch: int = 64, 
         if done % log_every == 0 or done == steps or stop:
             n = log_every if done % log_every == 0 else done % log_every
             msg = f"step {done}/{steps} loss {running / max(n, 1):.4f} {done * batch / el:.0f} samples/s {el:.0f}s"
+            if grounding is not None:
+                msg += f" grounding loss {g_running / max(n, 1):.4f}"
+                summary["grounding_loss"] = g_running / max(n, 1)
+                g_running = 0.0
             if val_idx.size and (done % (5 * log_every) == 0 or done == steps or stop):
                 summary["val_loss"] = val_loss()
                 msg += f" val {summary['val_loss']:.4f}"
@@ -186,6 +209,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--save-every", type=int, default=500)
     ap.add_argument("--log-every", type=int, default=100)
     ap.add_argument("--max-minutes", type=float, default=0.0)
+    ap.add_argument("--grounding", type=Path, nargs="*", default=[],
+                    help="ata_sim.grounding .npz files to co-train on (needs --backbone-lr-scale > 0)")
+    ap.add_argument("--grounding-weight", type=float, default=1.0)
+    ap.add_argument("--grounding-batch", type=int, default=32)
     ap.add_argument("--read-layer", type=int, default=None,
                     help="backbone layer the expert cross-attends to (default: the pretrained config's)")
     args = ap.parse_args(argv)
@@ -193,6 +220,11 @@ def main(argv: list[str] | None = None) -> None:
     model, prev = load_policy(args.init)
     if not isinstance(model, BackboneVla):
         ap.error(f"--init: {args.init} is not a BackboneVla (ata_sim.pretrain) model")
+    if args.grounding and args.backbone_lr_scale <= 0:
+        ap.error("--grounding: co-training needs --backbone-lr-scale > 0 (a frozen backbone learns nothing from it)")
+    if args.grounding_batch < 1:
+        ap.error(f"--grounding-batch: must be >= 1, got {args.grounding_batch}")
+    grounding = load_grounding(args.grounding) if args.grounding else None
     data = load_demos(args.demos, model.cfg.image_size)
     print(f"loaded {data.episodes} episodes, {len(data)} frames", file=sys.stderr)
     command = f"{prev.get('command', '?')} && python -m ata_sim.finetune " + " ".join(
@@ -203,6 +235,8 @@ def main(argv: list[str] | None = None) -> None:
                           cone_prob=args.cone_prob, attn_layer=args.attn_layer, val_episodes=args.val_episodes,
                           out=args.out, save_every=args.save_every, log_every=args.log_every,
                           max_seconds=60.0 * args.max_minutes, read_layer=args.read_layer,
+                          grounding=grounding, grounding_weight=args.grounding_weight,
+                          grounding_batch_size=args.grounding_batch,
                           info={"command": command, "threads": args.threads,
                                 "pretrain": {k: prev.get(k) for k in ("steps", "trained_steps", "train_seconds",
                                                                       "val_accuracy", "frames")}})

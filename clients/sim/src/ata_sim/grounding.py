@@ -23,6 +23,7 @@ The answer vocabulary (one classifier over the query token): 64 location tokens,
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -30,12 +31,15 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from .spec import SceneSpec, SpecError
+
 __all__ = [
     "ANSWERS",
     "COLOURS",
     "SHAPE_NAMES",
     "GroundingSet",
     "load_grounding",
+    "palette_spec",
     "render_set",
     "sample_questions",
 ]
@@ -63,9 +67,22 @@ class GroundingSet:
         return int(self.images.shape[0])
 
 
+def palette_spec(spec: SceneSpec, rng: np.random.Generator, colours: int, shapes: int) -> SceneSpec:
+    """``spec`` with every group's colours and shapes cut to one random subset of ``colours``
+    colours and ``shapes`` shapes: scenes of many look-alike objects (same colour or same shape),
+    where naming the object takes both words."""
+    cols = tuple(rng.choice(spec.target.colors, size=min(colours, len(spec.target.colors)), replace=False))
+    shps = tuple(rng.choice(spec.target.shapes, size=min(shapes, len(spec.target.shapes)), replace=False))
+    groups = tuple(dataclasses.replace(g, colors=cols, shapes=shps) for g in spec.distractors)
+    return dataclasses.replace(spec, target=dataclasses.replace(spec.target, colors=cols, shapes=shps),
+                               distractors=groups)
+
+
 def render_set(count: int, seed_start: int, image_size: int = 64, spec: Path = SPEC,
-               log_every: int = 1000) -> GroundingSet:
-    """Render ``count`` frames (seeds ``seed_start..``); the gripper is moved to a random pose."""
+               log_every: int = 1000, palette: tuple[int, int] | None = None) -> GroundingSet:
+    """Render ``count`` frames (seeds ``seed_start..``); the gripper is moved to a random pose.
+    With ``palette`` (colours, shapes), each frame draws from its own small palette
+    (:func:`palette_spec`)."""
     from .env import TabletopEnv
     from .spec import load_suite
 
@@ -74,11 +91,20 @@ def render_set(count: int, seed_start: int, image_size: int = 64, spec: Path = S
     shape = np.full((count, MAX_OBJECTS), -1, dtype=np.int64)
     uv = np.full((count, MAX_OBJECTS, 2), np.nan, dtype=np.float32)
     t0 = time.monotonic()
-    with TabletopEnv(load_suite(spec), image_size=image_size) as env:
+    base = load_suite(spec)
+    seed, skipped = seed_start, 0
+    with TabletopEnv(base, image_size=image_size) as env:
         for i in range(count):
-            seed = seed_start + i
-            obs = env.reset(seed)
-            rng = np.random.default_rng(seed)
+            while True:  # a seed whose objects do not fit on the table is skipped
+                rng = np.random.default_rng(seed)
+                if palette is not None:
+                    env.spec = palette_spec(base, rng, *palette)
+                seed += 1
+                try:
+                    obs = env.reset(seed - 1)
+                    break
+                except SpecError:
+                    skipped += 1
             for _ in range(int(rng.integers(0, 3))):  # a few random moves: the gripper anywhere
                 a = np.concatenate([rng.uniform(-1, 1, 3) * env.max_delta, rng.uniform(-1, 1, 1)])
                 obs, _, _ = env.step(a.astype(np.float32))
@@ -90,7 +116,8 @@ def render_set(count: int, seed_start: int, image_size: int = 64, spec: Path = S
                 shape[i, j] = SHAPE_NAMES.index(o.shape)
                 uv[i, j] = pts[j]
             if log_every and (i + 1) % log_every == 0:
-                print(f"rendered {i + 1}/{count} in {time.monotonic() - t0:.0f}s", file=sys.stderr, flush=True)
+                print(f"rendered {i + 1}/{count} in {time.monotonic() - t0:.0f}s ({skipped} seeds skipped: "
+                      "objects did not fit)", file=sys.stderr, flush=True)
     return GroundingSet(images, colour, shape, uv)
 
 
@@ -186,10 +213,21 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed-start", type=int, default=500000)
     ap.add_argument("--image-size", type=int, default=64)
     ap.add_argument("--spec", type=Path, default=SPEC)
+    ap.add_argument("--palette", default=None, metavar="COLOURS,SHAPES",
+                    help="each frame from its own random palette of this many colours and shapes")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
+    palette = None
+    if args.palette:
+        try:
+            c, s_ = (int(v) for v in args.palette.split(","))
+        except ValueError:
+            ap.error(f"--palette: expected COLOURS,SHAPES (two integers), got {args.palette!r}")
+        if c < 1 or s_ < 1:
+            ap.error(f"--palette: both counts must be >= 1, got {args.palette!r}")
+        palette = (c, s_)
     t0 = time.monotonic()
-    data = render_set(args.images, args.seed_start, args.image_size, args.spec)
+    data = render_set(args.images, args.seed_start, args.image_size, args.spec, palette=palette)
     save_grounding(data, args.out)
     print(f"wrote {args.out}: {len(data)} frames in {time.monotonic() - t0:.0f}s", file=sys.stderr)
 

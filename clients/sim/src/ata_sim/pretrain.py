@@ -34,7 +34,7 @@ from .guided_aug import blend
 from .policy import save_policy
 from .train import _normalise, augment
 
-__all__ = ["grey_keep", "grounding_accuracy", "main", "pretrain"]
+__all__ = ["grey_keep", "grounding_accuracy", "grounding_batch", "main", "pretrain"]
 
 
 def grey_keep(uv: torch.Tensor, size: int, sigma_px: torch.Tensor) -> torch.Tensor:
@@ -45,10 +45,10 @@ def grey_keep(uv: torch.Tensor, size: int, sigma_px: torch.Tensor) -> torch.Tens
     return torch.exp(-(du**2 + dv**2) / (2 * sigma_px[:, None, None] ** 2))
 
 
-def _batch(data: GroundingSet, idx: np.ndarray, rng: np.random.Generator, gen: torch.Generator,
-           cfg: BackboneConfig, shift: int, grey_prob: float, aug: bool = True
-           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[str]]:
-    texts, answers, tuv = sample_questions(data, idx, rng, cfg.image_size)
+def grounding_batch(data: GroundingSet, idx: np.ndarray, rng: np.random.Generator, gen: torch.Generator,
+                    cfg: BackboneConfig, shift: int, grey_prob: float, aug: bool = True, where_share: float = 0.6
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[str]]:
+    texts, answers, tuv = sample_questions(data, idx, rng, cfg.image_size, where_share)
     imgs = torch.from_numpy(data.images[idx])
     if aug:
         x, moved = augment(imgs, shift, gen)
@@ -85,9 +85,9 @@ def grounding_accuracy(model: BackboneVla, data: GroundingSet, frames: int = 102
     model.eval()
     with torch.no_grad():
         for s in range(0, idx.size, 256):
-            x, ids, ans, _ = _batch(data, idx[s:s + 256], rng, gen, model.cfg, 0, 0.0, aug=False)
-            hidden, _, _ = model.backbone(x, ids)
-            pred = model.answer_logits(hidden).argmax(dim=-1)
+            x, ids, ans, _ = grounding_batch(data, idx[s:s + 256], rng, gen, model.cfg, 0, 0.0, aug=False)
+            hidden, _, bias = model.backbone(x, ids)
+            pred = model.answer_logits(hidden, bias).argmax(dim=-1)
             for a, p in zip(ans.tolist(), pred.tolist(), strict=True):
                 kind = "where" if a < COUNT0 - 2 else ("yes/no" if a < COUNT0 else "count")
                 hits[kind].append(a == p)
@@ -124,9 +124,9 @@ def pretrain(data: GroundingSet, cfg: BackboneConfig, *, steps: int, batch: int 
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
         idx = rng.integers(0, len(data), size=batch)
-        x, ids, ans, _ = _batch(data, idx, rng, gen, cfg, shift, grey_prob)
-        hidden, _, _ = model.backbone(x, ids)
-        logits = model.answer_logits(hidden)
+        x, ids, ans, _ = grounding_batch(data, idx, rng, gen, cfg, shift, grey_prob)
+        hidden, _, bias = model.backbone(x, ids)
+        logits = model.answer_logits(hidden, bias)
         loss = torch.nn.functional.cross_entropy(logits, ans)
         opt.zero_grad(set_to_none=True)
         loss.backward()
