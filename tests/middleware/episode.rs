@@ -379,7 +379,8 @@ async fn action_guidance_not_applicable_is_reported() {
 async fn peak_attention_map_is_what_reaches_the_policy() {
     let mock = mock();
     let mut config = test_config();
-    config.guidance.attention_map = ata_guidance::AttentionMap::Peaks { count: 1, sigma: 1.5 };
+    config.guidance.attention_map =
+        ata_guidance::AttentionMap::Peaks { count: 1, sigma: 1.5, min_ratio: 0.0 };
     let mut h = start(config, mock.clone()).await;
     let start = pb::StartEpisodeRequest { overrides: Some(overrides("1", -1)) };
     let id = h.client.start_episode(start).await.unwrap().into_inner().episode_id;
@@ -393,7 +394,7 @@ async fn peak_attention_map_is_what_reaches_the_policy() {
     assert_eq!(d.default_guidance.unwrap().attention_map, "peak:1.5");
     assert_eq!(strategies[0].outcome, pb::Outcome::Applied as i32);
     let obs = decode(&sent);
-    let map = ata_guidance::AttentionMap::Peaks { count: 1, sigma: 1.5 };
+    let map = ata_guidance::AttentionMap::Peaks { count: 1, sigma: 1.5, min_ratio: 0.0 };
     let want = expected_frame_with(&mock, &obs, "agentview", Some(map), None);
     let raw = expected_frame(&mock, &obs, "agentview", true, None);
     let received = mock.control().received();

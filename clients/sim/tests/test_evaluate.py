@@ -206,10 +206,11 @@ def test_selfmask_arm_is_attn_at_contrast_one_and_sharper_above() -> None:
     assert np.abs(peaked[y, x].astype(int) - obs.image[y, x].astype(int)).max() <= 8  # the peak patch is kept
     arm = evaluate.make_arm("selfpeak", 2, "1", -1, 0.1)
     assert arm.peak and arm.selfmask_freq == "1"
-    assert evaluate.parse_attention_map("raw") is None and evaluate.parse_attention_map("peak:1.5") == (1, 1.5)
-    assert evaluate.parse_attention_map("peaks:3") == (3, 1.0)
-    assert evaluate.parse_attention_map("peaks:2:0.5") == (2, 0.5)
-    for bad in ("peak:0", "peaks:0", "peaks:17", "peaks:x", "peaks:2:0", "gauss"):
+    assert evaluate.parse_attention_map("raw") is None and evaluate.parse_attention_map("peak:1.5") == (1, 1.5, 0.0)
+    assert evaluate.parse_attention_map("peaks:3") == (3, 1.0, 0.0)
+    assert evaluate.parse_attention_map("peaks:2:0.5") == (2, 0.5, 0.0)
+    assert evaluate.parse_attention_map("peaks:2:1:0.3") == (2, 1.0, 0.3)
+    for bad in ("peak:0", "peaks:0", "peaks:17", "peaks:x", "peaks:2:0", "gauss", "peaks:2:1:1.5", "peaks:2:1:"):
         with pytest.raises(ValueError, match="attention-map"):
             evaluate.parse_attention_map(bad)
     evaluate._W.clear()
@@ -227,3 +228,6 @@ def test_peaks_map_matches_the_servers_rule() -> None:
     assert np.isclose(two[2, 2], np.exp(-1.0))  # the nearer peak wins
     assert evaluate.peak_cells(np.ones((3, 3)), 16) == [(0, 0), (0, 2), (2, 0), (2, 2)]
     np.testing.assert_array_equal(evaluate.peak_map(psi), evaluate.peak_map(psi, 1.0, 1))
+    # a later peak only at its share of the first: 0.7 < 0.8 * 0.9, 0.7 >= 0.7 * 0.9
+    np.testing.assert_array_equal(evaluate.peak_map(psi, 1.0, 2, 0.8), evaluate.peak_map(psi, 1.0, 1))
+    np.testing.assert_array_equal(evaluate.peak_map(psi, 1.0, 2, 0.7), two)

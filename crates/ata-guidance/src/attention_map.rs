@@ -13,10 +13,14 @@ pub enum AttentionMap {
     /// row-major order), combined by their maximum: keeps the few regions the policy attends
     /// to most and greys the rest, where a diffuse raw map keeps much of the frame.
     Peaks {
-        /// Peaks kept, 1..=[`AttentionMap::MAX_PEAKS`].
+        /// Peaks kept at most, 1..=[`AttentionMap::MAX_PEAKS`].
         count: usize,
         /// Standard deviation in patches, finite and > 0.
         sigma: f64,
+        /// A peak after the first is kept only if its value is at least this share of the
+        /// first's, in [0, 1]: a confident map keeps one region, a map torn between
+        /// look-alike objects keeps each of them (0: always `count` peaks).
+        min_ratio: f64,
     },
 }
 
@@ -25,23 +29,28 @@ impl AttentionMap {
     pub const DEFAULT_PEAK_SIGMA: f64 = 1.0;
     /// Most peaks [`AttentionMap::Peaks`] may keep.
     pub const MAX_PEAKS: usize = 16;
-    const FORMS: &str = "`raw`, `peak`, `peak:SIGMA`, `peaks:K` or `peaks:K:SIGMA`";
+    const FORMS: &str =
+        "`raw`, `peak`, `peak:SIGMA`, `peaks:K`, `peaks:K:SIGMA` or `peaks:K:SIGMA:MIN_RATIO`";
 
-    /// `raw`; `peak` (one peak, σ = 1 patch) or `peak:SIGMA`; `peaks:K` (K peaks, σ = 1) or
-    /// `peaks:K:SIGMA`.
+    /// `raw`; `peak` (one peak, σ = 1 patch) or `peak:SIGMA`; `peaks:K` (K peaks, σ = 1),
+    /// `peaks:K:SIGMA` or `peaks:K:SIGMA:MIN_RATIO` (later peaks kept only at that share of the
+    /// first's value or above).
     pub fn parse(text: &str) -> Result<Self, GuidanceError> {
         let bad = |why: String| GuidanceError::new("attention_map", why);
         let text = text.trim();
-        let (count, sigma) = match text {
+        let (count, sigma, ratio) = match text {
             "raw" | "" => return Ok(Self::Raw),
-            "peak" => ("1", None),
+            "peak" => ("1", None, None),
             other => {
                 if let Some(sigma) = other.strip_prefix("peak:") {
-                    ("1", Some(sigma))
+                    ("1", Some(sigma), None)
                 } else if let Some(rest) = other.strip_prefix("peaks:") {
                     match rest.split_once(':') {
-                        Some((count, sigma)) => (count, Some(sigma)),
-                        None => (rest, None),
+                        Some((count, rest)) => match rest.split_once(':') {
+                            Some((sigma, ratio)) => (count, Some(sigma), Some(ratio)),
+                            None => (count, Some(rest), None),
+                        },
+                        None => (rest, None, None),
                     }
                 } else {
                     return Err(bad(format!("must be {}, got {other:?}", Self::FORMS)));
@@ -65,16 +74,27 @@ impl AttentionMap {
         if !(sigma.is_finite() && sigma > 0.0) {
             return Err(bad(format!("peak width must be finite and > 0 patches, got {sigma}")));
         }
-        Ok(Self::Peaks { count, sigma })
+        let min_ratio = match ratio {
+            None => 0.0,
+            Some(r) => r.parse::<f64>().map_err(|e| bad(format!("peak ratio in {text:?}: {e}")))?,
+        };
+        if !(0.0..=1.0).contains(&min_ratio) {
+            return Err(bad(format!("peak ratio must be in [0, 1], got {min_ratio}")));
+        }
+        Ok(Self::Peaks { count, sigma, min_ratio })
     }
 
     /// The map the mask is built from: `grid` itself, or the Gaussians on its peaks.
     pub fn apply(&self, grid: AttentionGrid) -> AttentionGrid {
-        let Self::Peaks { count, sigma } = *self else {
+        let Self::Peaks { count, sigma, min_ratio } = *self else {
             return grid;
         };
         let (rows, cols) = (grid.rows(), grid.cols());
-        let peaks = peak_cells(grid.values(), cols, count);
+        let mut peaks = peak_cells(grid.values(), cols, count);
+        if let Some(&(r0, c0)) = peaks.first() {
+            let floor = min_ratio * grid.values()[r0 * cols + c0];
+            peaks.retain(|&(r, c)| grid.values()[r * cols + c] >= floor);
+        }
         let scale = -0.5 / (sigma * sigma);
         let values = (0..rows * cols)
             .map(|i| {
@@ -119,14 +139,17 @@ impl fmt::Display for AttentionMap {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match *self {
             Self::Raw => f.write_str("raw"),
-            Self::Peaks { count: 1, sigma } if sigma == Self::DEFAULT_PEAK_SIGMA => {
+            Self::Peaks { count, sigma, min_ratio } if min_ratio > 0.0 => {
+                write!(f, "peaks:{count}:{sigma}:{min_ratio}")
+            }
+            Self::Peaks { count: 1, sigma, .. } if sigma == Self::DEFAULT_PEAK_SIGMA => {
                 f.write_str("peak")
             }
-            Self::Peaks { count: 1, sigma } => write!(f, "peak:{sigma}"),
-            Self::Peaks { count, sigma } if sigma == Self::DEFAULT_PEAK_SIGMA => {
+            Self::Peaks { count: 1, sigma, .. } => write!(f, "peak:{sigma}"),
+            Self::Peaks { count, sigma, .. } if sigma == Self::DEFAULT_PEAK_SIGMA => {
                 write!(f, "peaks:{count}")
             }
-            Self::Peaks { count, sigma } => write!(f, "peaks:{count}:{sigma}"),
+            Self::Peaks { count, sigma, .. } => write!(f, "peaks:{count}:{sigma}"),
         }
     }
 }
@@ -138,7 +161,7 @@ mod tests {
     use super::*;
 
     fn peaks(count: usize, sigma: f64) -> AttentionMap {
-        AttentionMap::Peaks { count, sigma }
+        AttentionMap::Peaks { count, sigma, min_ratio: 0.0 }
     }
 
     #[test]
@@ -148,7 +171,12 @@ mod tests {
         assert_eq!(AttentionMap::parse(" peak:1.5 ").unwrap(), peaks(1, 1.5));
         assert_eq!(AttentionMap::parse("peaks:3").unwrap(), peaks(3, 1.0));
         assert_eq!(AttentionMap::parse("peaks:2:0.75").unwrap(), peaks(2, 0.75));
-        for m in [AttentionMap::Raw, peaks(1, 1.0), peaks(1, 2.5), peaks(3, 1.0), peaks(4, 0.5)] {
+        let gated = AttentionMap::Peaks { count: 2, sigma: 1.0, min_ratio: 0.25 };
+        assert_eq!(AttentionMap::parse("peaks:2:1:0.25").unwrap(), gated);
+        assert_eq!(AttentionMap::parse("peaks:2:1:0").unwrap(), peaks(2, 1.0));
+        for m in
+            [AttentionMap::Raw, peaks(1, 1.0), peaks(1, 2.5), peaks(3, 1.0), peaks(4, 0.5), gated]
+        {
             assert_eq!(AttentionMap::parse(&m.to_string()).unwrap(), m);
         }
         assert_eq!(peaks(1, 1.0).to_string(), "peak");
@@ -167,6 +195,11 @@ mod tests {
             "peaks:2:",
             "peaks:2:0",
             "peaks:-1:1",
+            "peaks:2:1:",
+            "peaks:2:1:1.5",
+            "peaks:2:1:-0.1",
+            "peaks:2:1:nan",
+            "peaks:2:1:0.5:1",
         ] {
             let e = AttentionMap::parse(bad).unwrap_err().to_string();
             assert!(e.contains("attention_map"), "{bad}: {e}");
@@ -214,6 +247,21 @@ mod tests {
         );
     }
 
+    #[test]
+    fn a_later_peak_is_kept_only_at_its_share_of_the_first() {
+        // 1x7: peaks at 0 (0.8), 3 (0.3) and 6 (0.1).
+        let grid = AttentionGrid::new(1, 7, vec![0.8, 0.0, 0.0, 0.3, 0.0, 0.0, 0.1]).unwrap();
+        let kept = |min_ratio: f64| {
+            let map = AttentionMap::Peaks { count: 3, sigma: 0.5, min_ratio }.apply(grid.clone());
+            [0, 3, 6].map(|i| map.values()[i] == 1.0)
+        };
+        assert_eq!(kept(0.0), [true, true, true]);
+        assert_eq!(kept(0.125), [true, true, true]); // 0.1 >= 0.125 * 0.8
+        assert_eq!(kept(0.3), [true, true, false]);
+        assert_eq!(kept(0.5), [true, false, false]);
+        assert_eq!(kept(1.0), [true, false, false]);
+    }
+
     proptest! {
         /// On any grid: at most `count` peaks, none next to another, each the highest cell
         /// not next to an earlier one; the map is 1 on each peak and within [0, 1] elsewhere.
@@ -250,7 +298,7 @@ mod tests {
                 prop_assert!((0..values.len()).all(|j| peaks.iter().any(|&p| touches(cell(j), p))));
             }
             let grid = AttentionGrid::new(rows, cols, values).unwrap();
-            let map = AttentionMap::Peaks { count, sigma }.apply(grid);
+            let map = AttentionMap::Peaks { count, sigma, min_ratio: 0.0 }.apply(grid);
             for &(r, c) in &peaks {
                 prop_assert_eq!(map.values()[r * cols + c], 1.0);
             }

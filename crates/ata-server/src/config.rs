@@ -50,8 +50,9 @@ pub struct GuidanceSection {
     /// Ask backends for per-head attention (averaged by the middleware).
     pub per_head: bool,
     /// The map the attention mask is built from: `raw` (the paper's), `peak[:SIGMA]` (a
-    /// Gaussian of SIGMA patches, default 1, on the attention's peak) or `peaks:K[:SIGMA]`
-    /// (Gaussians on its K highest peaks).
+    /// Gaussian of SIGMA patches, default 1, on the attention's peak) or
+    /// `peaks:K[:SIGMA[:MIN_RATIO]]` (Gaussians on its K highest peaks; later ones only at
+    /// MIN_RATIO of the first's value or above).
     #[serde(with = "crate::settings::attention_map_text")]
     pub attention_map: AttentionMap,
     /// Blur ablation: `never`, `first`, `random:P:SEED`.
@@ -314,7 +315,8 @@ pub struct ServeArgs {
     /// Attention probe time budget, milliseconds.
     #[arg(long, env = "ATA_PROBE_BUDGET_MS")]
     pub probe_budget_ms: Option<u32>,
-    /// The map the attention mask is built from: `raw`, `peak[:SIGMA]` or `peaks:K[:SIGMA]`.
+    /// The map the attention mask is built from: `raw`, `peak[:SIGMA]` or
+    /// `peaks:K[:SIGMA[:MIN_RATIO]]`.
     #[arg(long, env = "ATA_ATTENTION_MAP")]
     pub attention_map: Option<String>,
     /// Most open episodes.
@@ -686,13 +688,19 @@ mod tests {
     #[test]
     fn attention_map_from_file_and_flag() {
         let c = Config::from_toml("[guidance]\nattention_map = \"peak:2\"\n").unwrap();
-        assert_eq!(c.guidance.attention_map, AttentionMap::Peaks { count: 1, sigma: 2.0 });
+        assert_eq!(
+            c.guidance.attention_map,
+            AttentionMap::Peaks { count: 1, sigma: 2.0, min_ratio: 0.0 }
+        );
         assert_eq!(Config::from_toml(&c.to_toml().unwrap()).unwrap(), c);
         let bad = Config::from_toml("[guidance]\nattention_map = \"gauss\"\n").unwrap_err();
         assert!(format!("{bad:#}").contains("attention_map"), "{bad:#}");
         let args = ServeArgs { attention_map: Some("peak".into()), ..Default::default() };
         let c = Config::load(&args).unwrap();
-        assert_eq!(c.fixed().attention_map, AttentionMap::Peaks { count: 1, sigma: 1.0 });
+        assert_eq!(
+            c.fixed().attention_map,
+            AttentionMap::Peaks { count: 1, sigma: 1.0, min_ratio: 0.0 }
+        );
         let args = ServeArgs { attention_map: Some("peak:-1".into()), ..Default::default() };
         let e = Config::load(&args).unwrap_err().to_string();
         assert!(e.starts_with("--attention-map:") && e.contains("> 0"), "{e}");

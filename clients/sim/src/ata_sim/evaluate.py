@@ -212,40 +212,46 @@ def peak_cells(psi: np.ndarray, count: int = 1) -> list[tuple[int, int]]:
     return cells
 
 
-def peak_map(psi: np.ndarray, sigma: float = 1.0, count: int = 1) -> np.ndarray:
-    """``ata serve``'s ``attention_map = "peaks:COUNT:SIGMA"``: Gaussians of ``sigma`` patches on
-    ``psi``'s ``count`` highest peaks (:func:`peak_cells`), combined by their maximum."""
+def peak_map(psi: np.ndarray, sigma: float = 1.0, count: int = 1, min_ratio: float = 0.0) -> np.ndarray:
+    """``ata serve``'s ``attention_map = "peaks:COUNT:SIGMA:MIN_RATIO"``: Gaussians of ``sigma``
+    patches on ``psi``'s ``count`` highest peaks (:func:`peak_cells`) whose value is at least
+    ``min_ratio`` of the first's, combined by their maximum."""
     rr, cc = np.indices(psi.shape)
     out = np.zeros(psi.shape)
-    for r0, c0 in peak_cells(psi, count):
-        out = np.maximum(out, np.exp(-0.5 * ((rr - r0) ** 2 + (cc - c0) ** 2) / sigma**2))
+    cells = peak_cells(psi, count)
+    floor = min_ratio * psi[cells[0]] if cells else 0.0
+    for r0, c0 in cells:
+        if psi[r0, c0] >= floor:
+            out = np.maximum(out, np.exp(-0.5 * ((rr - r0) ** 2 + (cc - c0) ** 2) / sigma**2))
     return out
 
 
-def parse_attention_map(text: str) -> tuple[int, float] | None:
-    """``raw`` -> None; ``peak`` -> (1, 1.0), ``peak:SIGMA`` -> (1, SIGMA), ``peaks:K`` -> (K, 1.0),
-    ``peaks:K:SIGMA`` -> (K, SIGMA) (as ``ata serve --attention-map``)."""
+def parse_attention_map(text: str) -> tuple[int, float, float] | None:
+    """``raw`` -> None; ``peak`` -> (1, 1.0, 0.0), ``peak:SIGMA`` -> (1, SIGMA, 0.0), ``peaks:K`` ->
+    (K, 1.0, 0.0), ``peaks:K:SIGMA[:MIN_RATIO]`` -> (K, SIGMA, MIN_RATIO) (as ``ata serve
+    --attention-map``)."""
     t = text.strip()
     if t in ("raw", ""):
         return None
     head, colon, rest = t.partition(":")
-    count, sigma = "1", "1"
+    count, sigma, ratio = "1", "1", "0"
     if head == "peaks" and colon:
         count, colon, sigma = rest.partition(":")
-        sigma = sigma if colon else "1"
+        sigma, colon, ratio = sigma.partition(":") if colon else ("1", "", "")
+        ratio = ratio if colon else "0"
     elif head == "peak":
         sigma = rest if colon else "1"
     else:
         count = ""
     try:
-        k, s = int(count), float(sigma)
+        k, s, m = int(count), float(sigma), float(ratio)
     except ValueError:
-        k, s = 0, float("nan")
-    if 1 <= k <= 16 and np.isfinite(s) and s > 0:
-        return k, s
+        k, s, m = 0, float("nan"), float("nan")
+    if 1 <= k <= 16 and np.isfinite(s) and s > 0 and 0.0 <= m <= 1.0:
+        return k, s, m
     raise ValueError(
-        "--attention-map: must be raw, peak, peak:SIGMA, peaks:K or peaks:K:SIGMA with SIGMA > 0 and K in 1..16, "
-        f"got {text!r}"
+        "--attention-map: must be raw, peak, peak:SIGMA, peaks:K, peaks:K:SIGMA or peaks:K:SIGMA:MIN_RATIO with "
+        f"SIGMA > 0, K in 1..16 and MIN_RATIO in [0, 1], got {text!r}"
     )
 
 
@@ -478,7 +484,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--random-blur-p", type=float, default=0.1)
     ap.add_argument("--contrast", type=float, default=1.0, help="z-score factor of the selfmask arm")
     ap.add_argument("--attention-map", default="raw",
-                    help="the started server's --attention-map: raw (the paper's mask), peak[:SIGMA], peaks:K[:SIGMA]")
+                    help="the started server's --attention-map: raw (the paper's mask), peak[:SIGMA], "
+                    "peaks:K[:SIGMA[:MIN_RATIO]]")
     ap.add_argument("--exec", type=int, default=2, help="actions executed from each chunk")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--pictures", type=int, default=3, help="guided frames per arm picture (0: none)")
@@ -602,11 +609,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def write_pictures(
-    results: list[dict[str, Any]], model: Path, out: Path, peaks: tuple[int, float] | None = None
+    results: list[dict[str, Any]], model: Path, out: Path, peaks: tuple[int, float, float] | None = None
 ) -> list[Path]:
     """One picture per suite and arm from the frames the workers kept (see the module doc).
 
-    ``peaks``: (K, SIGMA) when the server ran with ``--attention-map peaks:K:SIGMA``; masks use that map.
+    ``peaks``: (K, SIGMA, MIN_RATIO) when the server ran with ``--attention-map
+    peaks:K:SIGMA:MIN_RATIO``; masks use that map.
     """
     kept = [r for r in results if r["frames"]]
     if not kept:
@@ -636,7 +644,7 @@ def write_pictures(
                  "state": np.asarray(fr["state"], dtype=np.float32)[None]}
         att = sess.run(["attention"], feeds)[0]
         heads = att[0, layer, :, off : off + rows * cols].reshape(-1, rows, cols)
-        return heads if peaks is None else peak_map(heads.mean(axis=0), peaks[1], peaks[0])[None]
+        return heads if peaks is None else peak_map(heads.mean(axis=0), peaks[1], peaks[0], peaks[2])[None]
 
     out.mkdir(parents=True, exist_ok=True)
     written = []
