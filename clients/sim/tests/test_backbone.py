@@ -139,6 +139,16 @@ def test_pointer_tune_and_cotraining_move_only_what_they_should(tmp_path: Path, 
     with pytest.raises(SystemExit):
         finetune_main(["--init", str(tmp_path / "base.safetensors"), "--demos", str(demos), "--out", str(co),
                        "--steps", "1", "--grounding", str(tmp_path / "g.npz")])
+    # a second pretraining stage: the backbone moves, the expert stays as it was
+    pre = tmp_path / "pre.safetensors"
+    pretrain_main(["--init", str(co), "--data", str(tmp_path / "g.npz"), "--out", str(pre), "--steps", "2",
+                   "--batch", "8", "--warmup", "1", "--log-every", "1"])
+    again, pinfo = load_policy(pre)
+    assert pinfo["trained_steps"] == 2 and "ata_sim.finetune" in pinfo["command"]
+    assert again.cfg == cot.cfg
+    later = again.state_dict()
+    assert not torch.equal(after["blocks.0.attn.qkv.weight"], later["blocks.0.attn.qkv.weight"])
+    assert all(torch.equal(after[k], later[k]) for k in ("head.weight", "readout", "action_scale"))
 
 
 @pytest.mark.parametrize("name", ["vla_bb", "vla_bb_s3"])

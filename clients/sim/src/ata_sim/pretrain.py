@@ -31,7 +31,7 @@ from .backbone import BackboneConfig, BackboneVla
 from .encoding import tokenize
 from .grounding import ANSWERS, COUNT0, GRID, LOC, GroundingSet, load_grounding, sample_questions
 from .guided_aug import blend
-from .policy import save_policy
+from .policy import load_policy, save_policy
 from .train import _normalise, augment
 
 __all__ = ["grey_keep", "grounding_accuracy", "grounding_batch", "main", "pretrain"]
@@ -97,14 +97,18 @@ def grounding_accuracy(model: BackboneVla, data: GroundingSet, frames: int = 102
 def pretrain(data: GroundingSet, cfg: BackboneConfig, *, steps: int, batch: int = 64, lr: float = 1e-3,
              warmup: int = 200, shift: int = 4, grey_prob: float = 0.3, seed: int = 0, out: Path | None = None,
              save_every: int = 500, log_every: int = 100, info: dict[str, Any] | None = None,
-             val: GroundingSet | None = None, max_seconds: float = 0.0) -> tuple[BackboneVla, dict[str, Any]]:
-    """Train the backbone on grounding questions; returns the model (eval mode) and a summary."""
+             val: GroundingSet | None = None, max_seconds: float = 0.0,
+             init: BackboneVla | None = None) -> tuple[BackboneVla, dict[str, Any]]:
+    """Train the backbone on grounding questions; returns the model (eval mode) and a summary.
+    ``init``: continue from this model (its expert, and its action normalisation, kept as they are)
+    instead of a fresh one of ``cfg``."""
     if steps < 1:
         raise ValueError(f"steps: must be >= 1, got {steps}")
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
-    model = BackboneVla(cfg)
+    model = BackboneVla(cfg) if init is None else init
+    cfg = model.cfg
     params = model.backbone_parameters()
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
 
@@ -177,6 +181,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--save-every", type=int, default=500)
     ap.add_argument("--log-every", type=int, default=100)
     ap.add_argument("--max-minutes", type=float, default=0.0, help="stop (and save) after this wall time")
+    ap.add_argument("--init", type=Path, default=None,
+                    help="continue from this BackboneVla (a second pretraining stage; the shape options are ignored)")
     ap.add_argument("--layers", type=int, default=4)
     ap.add_argument("--d-model", type=int, default=96)
     ap.add_argument("--expert-layers", type=int, default=2)
@@ -185,14 +191,22 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     cfg = BackboneConfig(layers=args.layers, d_model=args.d_model, expert_d=args.d_model,
                          expert_layers=args.expert_layers, read_layer=args.read_layer, answers=ANSWERS)
+    init = None
+    if args.init is not None:
+        init, prev = load_policy(args.init)
+        if not isinstance(init, BackboneVla):
+            ap.error(f"--init: {args.init} is not a BackboneVla (ata_sim.backbone)")
+        cfg = init.cfg
     data = load_grounding(args.data)
     val = load_grounding([args.val]) if args.val else None
     print(f"grounding frames: {len(data)}", file=sys.stderr)
     command = "python -m ata_sim.pretrain " + " ".join(argv if argv is not None else sys.argv[1:])
+    if args.init is not None:
+        command = f"{prev.get('command', '?')} && {command}"
     _, summary = pretrain(data, cfg, steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup,
                           shift=args.shift, grey_prob=args.grey_prob, seed=args.seed, out=args.out,
                           save_every=args.save_every, log_every=args.log_every, val=val,
-                          max_seconds=60.0 * args.max_minutes,
+                          max_seconds=60.0 * args.max_minutes, init=init,
                           info={"command": command, "threads": args.threads})
     print(json.dumps(summary, sort_keys=True))
 
