@@ -110,7 +110,8 @@ def test_pointer_tune_and_cotraining_move_only_what_they_should(tmp_path: Path, 
                        "--val", str(tmp_path / "g.npz"), "--out", str(out), "--pointer-layers", "1", "--steps", "3",
                        "--batch", "8", "--warmup", "1", "--log-every", "1"])
     tuned, info = load_policy(out)
-    assert isinstance(tuned, BackboneVla) and info["trained_steps"] == 3 and "where" in info["val_accuracy_g"]
+    assert isinstance(tuned, BackboneVla) and info["trained_steps"] == 3 and "where" in info["val_accuracy"]
+    assert info["stage"] == "pointer_tune"
     assert tuned.cfg.pointer_layers == 1 and tuned.cfg.pointer_probe and tuned.cfg.probe_layers == 3
     before, after = base.state_dict(), tuned.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before if not k.startswith(("point_", "answer.", "norm.")))

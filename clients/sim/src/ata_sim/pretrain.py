@@ -98,10 +98,13 @@ def pretrain(data: GroundingSet, cfg: BackboneConfig, *, steps: int, batch: int 
              warmup: int = 200, shift: int = 4, grey_prob: float = 0.3, seed: int = 0, out: Path | None = None,
              save_every: int = 500, log_every: int = 100, info: dict[str, Any] | None = None,
              val: GroundingSet | None = None, max_seconds: float = 0.0,
-             init: BackboneVla | None = None) -> tuple[BackboneVla, dict[str, Any]]:
+             init: BackboneVla | None = None, head_only: bool = False,
+             where_share: float = 0.6) -> tuple[BackboneVla, dict[str, Any]]:
     """Train the backbone on grounding questions; returns the model (eval mode) and a summary.
     ``init``: continue from this model (its expert, and its action normalisation, kept as they are)
-    instead of a fresh one of ``cfg``."""
+    instead of a fresh one of ``cfg``. ``head_only``: train only the answer head
+    (:meth:`BackboneVla.head_parameters`); the backbone runs without gradients, unchanged.
+    ``where_share``: share of location questions."""
     if steps < 1:
         raise ValueError(f"steps: must be >= 1, got {steps}")
     torch.manual_seed(seed)
@@ -109,7 +112,7 @@ def pretrain(data: GroundingSet, cfg: BackboneConfig, *, steps: int, batch: int 
     rng = np.random.default_rng(seed)
     model = BackboneVla(cfg) if init is None else init
     cfg = model.cfg
-    params = model.backbone_parameters()
+    params = model.head_parameters() if head_only else model.backbone_parameters()
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
 
     def lr_at(step: int) -> float:
@@ -118,8 +121,9 @@ def pretrain(data: GroundingSet, cfg: BackboneConfig, *, steps: int, batch: int 
         p = (step - warmup) / max(1, steps - warmup)
         return lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, p)))
 
-    summary: dict[str, Any] = {"stage": "pretrain", "seed": seed, "steps": steps, "batch": batch, "lr": lr,
-                               "shift": shift, "grey_prob": grey_prob, "frames": len(data), **(info or {})}
+    summary: dict[str, Any] = {"stage": "pointer_tune" if head_only else "pretrain", "seed": seed, "steps": steps,
+                               "batch": batch, "lr": lr, "shift": shift, "grey_prob": grey_prob,
+                               "where_share": where_share, "frames": len(data), **(info or {})}
     t0 = time.monotonic()
     running, correct, seen = 0.0, 0, 0
     model.train()
@@ -128,8 +132,9 @@ def pretrain(data: GroundingSet, cfg: BackboneConfig, *, steps: int, batch: int 
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
         idx = rng.integers(0, len(data), size=batch)
-        x, ids, ans, _ = grounding_batch(data, idx, rng, gen, cfg, shift, grey_prob)
-        hidden, _, bias = model.backbone(x, ids)
+        x, ids, ans, _ = grounding_batch(data, idx, rng, gen, cfg, shift, grey_prob, where_share=where_share)
+        with torch.set_grad_enabled(not head_only):
+            hidden, _, bias = model.backbone(x, ids)
         logits = model.answer_logits(hidden, bias)
         loss = torch.nn.functional.cross_entropy(logits, ans)
         opt.zero_grad(set_to_none=True)
