@@ -1,11 +1,12 @@
 # ruff: noqa
 # One-off diagnostic (run with .venv/bin/python from the repository root):
-#   stem_shape_capacity.py [STEPS]
+#   stem_shape_capacity.py [STEPS] [fine]
 # Can BackboneVla's conv stem encode shape at all? A fresh stem (same architecture) plus a
 # linear layer is trained directly on the shape of the object under each patch (privileged
 # labels, frames 0..5599 of the dense 4-colour x 2-shape grounding set; batch 64 frames,
 # Adam 1e-3), then scored on frames 5600..6999. A diagnostic of the architecture, not a model
-# anything uses.
+# anything uses. `fine`: a stem with one more convolution at full resolution (stride 1, 32
+# channels) before the three stride-2 ones, to see whether resolution is what shape needs.
 import sys, time
 import numpy as np, torch
 from ata_sim.backbone import BackboneConfig, BackboneVla
@@ -18,6 +19,9 @@ steps = int(sys.argv[1]) if len(sys.argv) > 1 else 600
 d = load_grounding(["out/sim/grounding/dense42.npz"])
 cfg = BackboneConfig()
 m = BackboneVla(cfg)
+if len(sys.argv) > 2 and sys.argv[2] == "fine":
+    m.stem = torch.nn.Sequential(torch.nn.Conv2d(5, 32, 3, padding=1), torch.nn.GELU(),
+                                 torch.nn.Conv2d(32, 32, 3, stride=2, padding=1), torch.nn.GELU(), *list(m.stem)[2:])
 head = torch.nn.Linear(cfg.d_model, 9)
 cell = cfg.image_size / GRID
 labels = np.full((len(d), GRID * GRID), -1, dtype=np.int64)
@@ -49,5 +53,5 @@ with torch.no_grad():
     pred = logits(idx).reshape(-1, 9).argmax(-1)
     acc = float((pred[y >= 0] == y[y >= 0]).float().mean())
     chance = float((y[y >= 0] == torch.mode(y[y >= 0]).values).float().mean())
-print(f"fresh stem trained on patch shape for {steps} steps ({time.monotonic() - t0:.0f} s): held-out {100 * acc:.1f} %, "
+print(f"fresh {'fine ' if len(sys.argv) > 2 else ''}stem trained on patch shape for {steps} steps ({time.monotonic() - t0:.0f} s): held-out {100 * acc:.1f} %, "
       f"majority {100 * chance:.1f} %")
