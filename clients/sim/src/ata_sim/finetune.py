@@ -224,6 +224,8 @@ def main(argv: list[str] | None = None) -> None:
         ap.error("--grounding: co-training needs --backbone-lr-scale > 0 (a frozen backbone learns nothing from it)")
     if args.grounding_batch < 1:
         ap.error(f"--grounding-batch: must be >= 1, got {args.grounding_batch}")
+    if not args.grounding_weight >= 0:
+        ap.error(f"--grounding-weight: must be >= 0, got {args.grounding_weight}")
     grounding = load_grounding(args.grounding) if args.grounding else None
     data = load_demos(args.demos, model.cfg.image_size)
     print(f"loaded {data.episodes} episodes, {len(data)} frames", file=sys.stderr)
