@@ -81,6 +81,18 @@ def test_pretrain_finetune_export_run(tmp_path: Path, frames: GroundingSet) -> N
     assert meta["ata.num_layers"] == "2" and meta["ata.camera.front.token_offset"] == "0"
 
 
+def test_fine_stem_pretrains_and_exports(tmp_path: Path, frames: GroundingSet) -> None:
+    save_grounding(frames, tmp_path / "g.npz")
+    out = tmp_path / "fine.safetensors"
+    pretrain_main(["--data", str(tmp_path / "g.npz"), "--out", str(out), "--steps", "2", "--batch", "4",
+                   "--warmup", "1", "--d-model", "32", "--layers", "1", "--expert-layers", "1", "--fine-stem"])
+    model, _ = load_policy(out)
+    assert isinstance(model, BackboneVla) and model.cfg.fine_stem
+    convs = [m for m in model.stem if isinstance(m, torch.nn.Conv2d)]
+    assert [c.stride[0] for c in convs] == [1, 2, 2, 2]
+    assert export_onnx(model, tmp_path / "fine.onnx") <= TOLERANCE
+
+
 def test_palette_frames_hold_look_alikes() -> None:
     from ata_sim.grounding import COLOURS, SHAPE_NAMES, SPEC, palette_spec
     from ata_sim.spec import load_suite

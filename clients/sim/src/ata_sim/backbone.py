@@ -6,7 +6,8 @@ Backbone (pretrained on image-text grounding, :mod:`ata_sim.pretrain`): sequence
 attention, pre-norm, ``layers`` (4) layers of width ``d_model`` (96), 4 heads.
 
 - image: the 64x64 frame plus two pixel-coordinate channels through a 3-conv stem (stride 2
-  each) to an 8x8 grid, one token per patch, row-major, at positions ``0..64`` (token_offset 0).
+  each; ``fine_stem``: one stride-1 convolution before them) to an 8x8 grid, one token per
+  patch, row-major, at positions ``0..64`` (token_offset 0).
   The vision stem is not conditioned on language: text and image meet only in the transformer;
 - instruction: the contract's ``bytes`` encoding, 4 bytes merged into one token (16 tokens,
   all-padding tokens masked as keys);
@@ -59,6 +60,9 @@ class BackboneConfig(PolicyConfig):
     #: pointer (0: the pointer reads the last layer directly); trained by
     #: :mod:`ata_sim.pointer_tune` with the backbone frozen, so the actions do not change
     pointer_layers: int = 0
+    #: one more convolution at full resolution (stride 1, 32 channels) before the three stride-2
+    #: ones: the stem sees shape detail the first stride-2 convolution loses
+    fine_stem: bool = False
 
     @property
     def probe_layers(self) -> int:
@@ -124,8 +128,10 @@ class BackboneVla(nn.Module):
         super().__init__()
         self.cfg = cfg
         d, de = cfg.d_model, cfg.expert_d
+        first = [nn.Conv2d(5, 32, 3, padding=1), nn.GELU(), nn.Conv2d(32, 32, 3, stride=2, padding=1)] \
+            if cfg.fine_stem else [nn.Conv2d(5, 32, 3, stride=2, padding=1)]
         self.stem = nn.Sequential(
-            nn.Conv2d(5, 32, 3, stride=2, padding=1), nn.GELU(),
+            *first, nn.GELU(),
             nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GELU(),
             nn.Conv2d(64, d, 3, stride=2, padding=1),
         )

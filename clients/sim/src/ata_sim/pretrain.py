@@ -192,10 +192,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--d-model", type=int, default=96)
     ap.add_argument("--expert-layers", type=int, default=2)
     ap.add_argument("--read-layer", type=int, default=-1)
+    ap.add_argument("--fine-stem", action="store_true", help="a stride-1 convolution before the stride-2 stem")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     cfg = BackboneConfig(layers=args.layers, d_model=args.d_model, expert_d=args.d_model,
-                         expert_layers=args.expert_layers, read_layer=args.read_layer, answers=ANSWERS)
+                         expert_layers=args.expert_layers, read_layer=args.read_layer, answers=ANSWERS,
+                         fine_stem=args.fine_stem)
     init = None
     if args.init is not None:
         init, prev = load_policy(args.init)
