@@ -165,10 +165,15 @@ class BackboneVla(nn.Module):
         self.register_buffer("state_offset", torch.tensor(cfg.state_offset, dtype=torch.float32))
         self.register_buffer("state_scale", torch.tensor(cfg.state_scale, dtype=torch.float32))
 
-    def backbone_parameters(self) -> list[nn.Parameter]:
-        mods = [self.stem, self.img_norm, self.byte, self.group, *self.blocks, *self.pointer_blocks, self.norm,
-                self.point_q, self.point_k, self.answer]
+    def trunk_parameters(self) -> list[nn.Parameter]:
+        """The backbone without its answer head: vision stem, text embedding, layers, positions and
+        query token, what the action expert reads."""
+        mods = [self.stem, self.img_norm, self.byte, self.group, *self.blocks]
         return [*(p for m in mods for p in m.parameters()), self.img_pos, self.byte_pos, self.text_pos, self.query]
+
+    def backbone_parameters(self) -> list[nn.Parameter]:
+        """Trunk and answer head: what pretraining trains."""
+        return [*self.trunk_parameters(), *self.head_parameters()]
 
     def expert_parameters(self) -> list[nn.Parameter]:
         ids = {id(p) for p in self.backbone_parameters()}

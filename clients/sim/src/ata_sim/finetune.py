@@ -63,12 +63,11 @@ def finetune(model: BackboneVla, data: DemoSet, *, steps: int, batch: int = 64, 
     for p in model.backbone_parameters():
         p.requires_grad_(not frozen)
     groups: list[dict[str, Any]] = [{"params": model.expert_parameters(), "scale": 1.0}]
-    if not frozen:
-        head = {id(p) for p in model.head_parameters()} if grounding is not None else set()
-        groups.append({"params": [p for p in model.backbone_parameters() if id(p) not in head],
-                       "scale": backbone_lr_scale})
-        if head:
-            groups.append({"params": model.head_parameters(), "scale": 1.0})
+    if not frozen and grounding is not None:  # the answer head learns at the expert's rate
+        groups += [{"params": model.trunk_parameters(), "scale": backbone_lr_scale},
+                   {"params": model.head_parameters(), "scale": 1.0}]
+    elif not frozen:
+        groups.append({"params": model.backbone_parameters(), "scale": backbone_lr_scale})
     opt = torch.optim.AdamW(groups, lr=lr, weight_decay=1e-4)
     layer = attn_layer if attn_layer >= 0 else model.cfg.layers + attn_layer
     val_eps = set(rng.choice(data.episodes, size=val_episodes, replace=False).tolist()) if val_episodes else set()

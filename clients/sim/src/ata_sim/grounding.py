@@ -99,12 +99,13 @@ def render_set(count: int, seed_start: int, image_size: int = 64, spec: Path = S
                 rng = np.random.default_rng(seed)
                 if palette is not None:
                     env.spec = palette_spec(base, rng, *palette)
-                seed += 1
                 try:
-                    obs = env.reset(seed - 1)
+                    obs = env.reset(seed)
                     break
                 except SpecError:
                     skipped += 1
+                finally:
+                    seed += 1
             for _ in range(int(rng.integers(0, 3))):  # a few random moves: the gripper anywhere
                 a = np.concatenate([rng.uniform(-1, 1, 3) * env.max_delta, rng.uniform(-1, 1, 1)])
                 obs, _, _ = env.step(a.astype(np.float32))
